@@ -1,0 +1,526 @@
+"""Finite MDPs as sparse successor tables, and the exact operators of the paper (Section II-A).
+
+A :class:`TabularMDP` stores, for every (s, a), at most ``B`` successors ``next_states[s, a, b]``
+with probabilities ``probs[s, a, b]`` (SPEC section 1: a Garnet has branching ``B``). Every
+operator below takes an optional leading batch dimension (many MDPs of the same shape at once) and
+uses only the table: expectations are gathers, ``O(S * A * B)``, and no dense ``S x S`` object is
+ever built unless :meth:`TabularMDP.dense_transitions` is called.
+
+Notation follows the paper: ``f*_Q(s) = max_a Q(s, a)``, ``f^pi_Q(s) = sum_a pi(a|s) Q(s, a)``,
+``T*_R Q = R + gamma P f*_Q``, ``J* Q = Q - gamma P f*_Q`` (Definition 9), and Theorem 2:
+``Q*_{J*Q} = Q``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Literal, NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = [
+    "TabularMDP",
+    "Solution",
+    "v_star",
+    "v_pi",
+    "t_star",
+    "t_pi",
+    "j_star",
+    "j_pi",
+    "bellman_residual",
+    "policy_evaluation",
+    "q_pi",
+    "value_iteration",
+    "policy_iteration",
+    "solve",
+    "q_star",
+]
+
+EvalMethod = Literal["auto", "dense", "gmres", "richardson"]
+
+# Below this many states a dense LU solve of (I - gamma P_pi) V = R_pi is cheapest and exact.
+_DENSE_MAX_STATES = 256
+
+
+def _as_tensor(x: object, dtype: torch.dtype, device: torch.device | str | None) -> Tensor:
+    if isinstance(x, Tensor):
+        return x.to(device=device if device is not None else x.device, dtype=dtype)
+    return torch.as_tensor(np.asarray(x), dtype=dtype, device=device)
+
+
+class TabularMDP:
+    """A finite MDP ``(S, A, P, R, gamma)`` with a sparse, fixed-width successor table.
+
+    Args:
+        next_states: ``[*batch, S, A, B]`` integer successor indices.
+        probs: ``[*batch, S, A, B]`` their probabilities (rows sum to one; padding slots have 0).
+        reward: ``[*batch, S, A]`` reward R(s, a).
+        gamma: discount in [0, 1), a float or a ``[*batch]`` tensor.
+        device: where the tensors live (default: where ``next_states`` is, or CPU).
+        validate: check shapes, ranges and normalisation (on by default; cheap).
+
+    Probabilities and rewards are float64: every exact quantity of the project is.
+    """
+
+    def __init__(
+        self,
+        next_states: Tensor | np.ndarray,
+        probs: Tensor | np.ndarray,
+        reward: Tensor | np.ndarray,
+        gamma: float | Tensor | np.ndarray,
+        *,
+        device: torch.device | str | None = None,
+        validate: bool = True,
+    ) -> None:
+        self.next_states = _as_tensor(next_states, torch.int64, device)
+        device = self.next_states.device
+        self.probs = _as_tensor(probs, torch.float64, device)
+        self.reward = _as_tensor(reward, torch.float64, device)
+        gamma_t = _as_tensor(gamma, torch.float64, device)
+        self.gamma = gamma_t.expand(self.batch_shape).clone() if gamma_t.dim() == 0 else gamma_t
+        if validate:
+            self.validate()
+
+    # ------------------------------------------------------------------ shapes
+    @property
+    def batch_shape(self) -> torch.Size:
+        return self.next_states.shape[:-3]
+
+    @property
+    def n_states(self) -> int:
+        return self.next_states.shape[-3]
+
+    @property
+    def n_actions(self) -> int:
+        return self.next_states.shape[-2]
+
+    @property
+    def branching(self) -> int:
+        return self.next_states.shape[-1]
+
+    @property
+    def device(self) -> torch.device:
+        return self.next_states.device
+
+    def __len__(self) -> int:
+        if not self.batch_shape:
+            raise TypeError("an unbatched TabularMDP has no len(); check .batch_shape")
+        return self.batch_shape[0]
+
+    def __repr__(self) -> str:
+        return (
+            f"TabularMDP(batch_shape={tuple(self.batch_shape)}, S={self.n_states}, "
+            f"A={self.n_actions}, B={self.branching}, device={self.device})"
+        )
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` with a fix-it message if the table is not a valid MDP."""
+        ns, p, r = self.next_states, self.probs, self.reward
+        if ns.dim() < 3:
+            raise ValueError(
+                f"next_states must have shape [*batch, S, A, B], got {tuple(ns.shape)}"
+            )
+        if p.shape != ns.shape:
+            raise ValueError(
+                f"probs has shape {tuple(p.shape)} but next_states has {tuple(ns.shape)}; "
+                "they must match slot for slot"
+            )
+        if r.shape != ns.shape[:-1]:
+            raise ValueError(
+                f"reward must have shape [*batch, S, A] = {tuple(ns.shape[:-1])}, "
+                f"got {tuple(r.shape)}"
+            )
+        if self.gamma.shape != self.batch_shape:
+            raise ValueError(
+                f"gamma must be a scalar or have the batch shape {tuple(self.batch_shape)}, "
+                f"got {tuple(self.gamma.shape)}"
+            )
+        if ns.numel() and (int(ns.min()) < 0 or int(ns.max()) >= self.n_states):
+            raise ValueError(
+                f"next_states must lie in [0, {self.n_states - 1}], found values in "
+                f"[{int(ns.min())}, {int(ns.max())}]"
+            )
+        if not torch.isfinite(p).all() or not torch.isfinite(r).all():
+            raise ValueError("probs and reward must be finite (found NaN or inf)")
+        if (p < 0).any():
+            raise ValueError("probs must be non-negative")
+        row_err = (p.sum(-1) - 1.0).abs().max().item() if p.numel() else 0.0
+        if row_err > 1e-9:
+            raise ValueError(
+                f"each probs[..., s, a, :] must sum to 1; the worst row is off by {row_err:.3g}"
+            )
+        if ((self.gamma < 0) | (self.gamma >= 1)).any():
+            raise ValueError(f"gamma must lie in [0, 1), got {self.gamma.tolist()}")
+
+    # ------------------------------------------------------------ constructors
+    @classmethod
+    def from_dense(
+        cls,
+        transitions: Tensor | np.ndarray,
+        reward: Tensor | np.ndarray,
+        gamma: float | Tensor,
+        *,
+        device: torch.device | str | None = None,
+    ) -> TabularMDP:
+        """Build from a dense ``[*batch, S, A, S]`` kernel (small MDPs, tests)."""
+        p = _as_tensor(transitions, torch.float64, device)
+        s = p.shape[-1]
+        next_states = torch.arange(s, device=p.device).expand(p.shape).contiguous()
+        return cls(next_states, p, reward, gamma, device=p.device)
+
+    @staticmethod
+    def stack(mdps: Sequence[TabularMDP]) -> TabularMDP:
+        """Stack unbatched MDPs of one shape into a batch ``[len(mdps), ...]``."""
+        if not mdps:
+            raise ValueError("TabularMDP.stack needs at least one MDP")
+        shapes = {tuple(m.next_states.shape) for m in mdps}
+        if len(shapes) != 1:
+            raise ValueError(f"cannot stack MDPs of different shapes: {sorted(shapes)}")
+        return TabularMDP(
+            torch.stack([m.next_states for m in mdps]),
+            torch.stack([m.probs for m in mdps]),
+            torch.stack([m.reward for m in mdps]),
+            torch.stack([m.gamma for m in mdps]),
+            validate=False,
+        )
+
+    def __getitem__(self, index: int | slice | Tensor) -> TabularMDP:
+        if not self.batch_shape:
+            raise TypeError("cannot index an unbatched TabularMDP")
+        return TabularMDP(
+            self.next_states[index],
+            self.probs[index],
+            self.reward[index],
+            self.gamma[index],
+            validate=False,
+        )
+
+    def to(self, device: torch.device | str) -> TabularMDP:
+        return TabularMDP(
+            self.next_states, self.probs, self.reward, self.gamma, device=device, validate=False
+        )
+
+    def with_reward(self, reward: Tensor | np.ndarray) -> TabularMDP:
+        """The same dynamics with another reward ``[*batch, S, A]``."""
+        r = _as_tensor(reward, torch.float64, self.device).expand(self.reward.shape)
+        return TabularMDP(self.next_states, self.probs, r, self.gamma, validate=False)
+
+    def dense_transitions(self) -> Tensor:
+        """The dense kernel ``P[*batch, s, a, s']``: ``O(S^2 A)`` memory, built only on request."""
+        out = torch.zeros(
+            (*self.batch_shape, self.n_states, self.n_actions, self.n_states),
+            dtype=self.probs.dtype,
+            device=self.device,
+        )
+        return out.scatter_add_(-1, self.next_states, self.probs)
+
+    # ----------------------------------------------------------- expectations
+    def _gamma_sa(self, like: Tensor) -> Tensor:
+        return self.gamma.to(like.dtype).reshape(*self.batch_shape, 1, 1)
+
+    def expect(self, v: Tensor) -> Tensor:
+        """``(P v)(s, a) = sum_b probs[s, a, b] v[next_states[s, a, b]]``.
+
+        ``v`` is ``[*batch, S]``; an unbatched MDP also accepts extra leading dimensions
+        (many value functions at once), and a batched one accepts a shared ``[S]``.
+        """
+        return _gather_expect(v, self.next_states, self.probs, self.batch_shape)
+
+    def reward_or(self, reward: Tensor | None) -> Tensor:
+        return self.reward if reward is None else reward
+
+
+def _gather_expect(v: Tensor, index: Tensor, weight: Tensor, batch_shape: torch.Size) -> Tensor:
+    """Sum over the last axis of ``weight * v[index]``, batched over ``batch_shape``."""
+    weight = weight.to(v.dtype)
+    if not batch_shape:
+        return (v[..., index] * weight).sum(-1)
+    if v.dim() == 1:
+        v = v.expand(*batch_shape, v.shape[0])
+    if v.shape[: len(batch_shape)] != batch_shape or v.dim() != len(batch_shape) + 1:
+        raise ValueError(
+            f"a batched MDP (batch {tuple(batch_shape)}) needs values of shape "
+            f"{(*batch_shape, 'S')}, got {tuple(v.shape)}"
+        )
+    n = math.prod(batch_shape)
+    flat_index = index.reshape(n, -1)
+    vals = v.reshape(n, -1).gather(1, flat_index).reshape(index.shape)
+    return (vals * weight).sum(-1)
+
+
+# --------------------------------------------------------------------------- operators (Def. 9)
+def v_star(q: Tensor) -> Tensor:
+    """``f*_Q(s) = max_a Q(s, a)``."""
+    return q.amax(-1)
+
+
+def v_pi(q: Tensor, policy: Tensor) -> Tensor:
+    """``f^pi_Q(s) = sum_a pi(a|s) Q(s, a)``; ``policy`` is ``[..., S, A]`` probabilities."""
+    return (policy.to(q.dtype) * q).sum(-1)
+
+
+def t_star(mdp: TabularMDP, q: Tensor, reward: Tensor | None = None) -> Tensor:
+    """Optimal Bellman operator ``T*_R Q = R + gamma P f*_Q``."""
+    r = mdp.reward_or(reward).to(q.dtype)
+    return r + mdp._gamma_sa(q) * mdp.expect(v_star(q))
+
+
+def t_pi(mdp: TabularMDP, q: Tensor, policy: Tensor, reward: Tensor | None = None) -> Tensor:
+    """Policy Bellman operator ``T^pi_R Q = R + gamma P f^pi_Q``."""
+    r = mdp.reward_or(reward).to(q.dtype)
+    return r + mdp._gamma_sa(q) * mdp.expect(v_pi(q, policy))
+
+
+def j_star(mdp: TabularMDP, q: Tensor) -> Tensor:
+    """Inverse optimal Bellman operator, Eq. (9): ``J*Q = Q - gamma P f*_Q``.
+
+    Differentiable in ``q`` (autograd flows through the max like a subgradient), which is what
+    RCAL's exact penalty ``mean |J*Q|`` needs.
+    """
+    return q - mdp._gamma_sa(q) * mdp.expect(v_star(q))
+
+
+def j_pi(mdp: TabularMDP, q: Tensor, policy: Tensor) -> Tensor:
+    """Inverse policy Bellman operator, Eq. (10): ``J^pi Q = Q - gamma P f^pi_Q``."""
+    return q - mdp._gamma_sa(q) * mdp.expect(v_pi(q, policy))
+
+
+def bellman_residual(mdp: TabularMDP, q: Tensor, reward: Tensor | None = None) -> Tensor:
+    """``max_{s,a} |T*_R Q - Q|`` per MDP (``[*batch]``): zero exactly at ``Q = Q*_R``."""
+    return (t_star(mdp, q, reward) - q).abs().amax(dim=(-2, -1))
+
+
+# --------------------------------------------------------------------------- evaluation
+def _policy_table(mdp: TabularMDP, policy: Tensor) -> tuple[Tensor, Tensor]:
+    """Successor table of the Markov chain ``P_pi``: ``(index, weight)`` of shape ``[*, S, K]``.
+
+    For a deterministic policy K = B (a gather of the chosen action's successors); otherwise
+    K = A * B with weights ``pi(a|s) p(s'|s, a)``.
+    """
+    policy = policy.to(torch.float64)
+    s, a, b = mdp.n_states, mdp.n_actions, mdp.branching
+    ns = mdp.next_states.expand(*policy.shape[:-2], s, a, b) if not mdp.batch_shape else None
+    ns = mdp.next_states if ns is None else ns
+    probs = mdp.probs.expand(ns.shape)
+    if bool(((policy == 0) | (policy == 1)).all()):
+        act = policy.argmax(-1, keepdim=True).unsqueeze(-1).expand(*ns.shape[:-2], 1, b)
+        return ns.gather(-2, act).squeeze(-2), probs.gather(-2, act).squeeze(-2)
+    weight = policy.unsqueeze(-1) * probs
+    return ns.reshape(*ns.shape[:-2], a * b), weight.reshape(*weight.shape[:-2], a * b)
+
+
+def _chain_matvec(index: Tensor, weight: Tensor) -> Callable[[Tensor], Tensor]:
+    """``v -> P_pi v`` over flattened ``[n, S]`` values."""
+    n = index.shape[0]
+    flat = index.reshape(n, -1)
+
+    def matvec(v: Tensor) -> Tensor:
+        return (v.gather(1, flat).reshape(index.shape) * weight).sum(-1)
+
+    return matvec
+
+
+def _gmres(
+    apply_a: Callable[[Tensor], Tensor],
+    b: Tensor,
+    x0: Tensor,
+    *,
+    tol: float,
+    restart: int = 40,
+    max_restarts: int = 200,
+) -> tuple[Tensor, Tensor]:
+    """Batched restarted GMRES for ``A x = b`` (rows of ``b`` are independent systems).
+
+    Stops when every row's max-norm residual is below ``tol``. Returns ``(x, residual_inf)``.
+    """
+    x = x0.clone()
+    n = b.shape[0]
+    tiny = torch.finfo(b.dtype).tiny
+    for _ in range(max_restarts):
+        r = b - apply_a(x)
+        res_inf = r.abs().amax(-1)
+        if bool((res_inf <= tol).all()):
+            return x, res_inf
+        beta = r.norm(dim=-1)
+        basis = [r / beta.clamp_min(tiny).unsqueeze(-1)]
+        h = torch.zeros(n, restart + 1, restart, dtype=b.dtype, device=b.device)
+        m = restart
+        for j in range(restart):
+            w = apply_a(basis[j])
+            for i in range(j + 1):  # modified Gram-Schmidt
+                hij = (w * basis[i]).sum(-1)
+                h[:, i, j] = hij
+                w = w - hij.unsqueeze(-1) * basis[i]
+            hn = w.norm(dim=-1)
+            h[:, j + 1, j] = hn
+            basis.append(w / hn.clamp_min(tiny).unsqueeze(-1))
+            if bool((hn <= 1e-14 * beta.clamp_min(tiny)).all()):  # happy breakdown everywhere
+                m = j + 1
+                break
+        rhs = torch.zeros(n, m + 1, 1, dtype=b.dtype, device=b.device)
+        rhs[:, 0, 0] = beta
+        y = torch.linalg.lstsq(h[:, : m + 1, :m], rhs).solution.squeeze(-1)  # [n, m]
+        x = x + torch.einsum("nj,jns->ns", y, torch.stack(basis[:m]))
+    r = b - apply_a(x)
+    return x, r.abs().amax(-1)
+
+
+def policy_evaluation(
+    mdp: TabularMDP,
+    policy: Tensor,
+    reward: Tensor | None = None,
+    *,
+    method: EvalMethod = "auto",
+    tol: float = 1e-11,
+    x0: Tensor | None = None,
+) -> Tensor:
+    """Exact ``V^pi_R = (I - gamma P_pi)^{-1} R_pi``, ``[*batch, S]``.
+
+    ``method``: ``dense`` (LU solve of the ``S x S`` system; small S only), ``gmres`` (batched
+    Krylov solve over the sparse table, residual below ``tol``), ``richardson`` (the fixed point
+    iteration ``V <- R_pi + gamma P_pi V``, stopped with the a-posteriori bound
+    ``gamma/(1-gamma) ||V_k - V_{k-1}|| <= tol``), or ``auto`` (dense up to 256 states, else GMRES).
+    """
+    r = mdp.reward_or(reward).to(torch.float64)
+    policy = policy.to(torch.float64)
+    r_pi = (policy * r).sum(-1)
+    index, weight = _policy_table(mdp, policy)
+    out_shape = r_pi.shape
+    s = mdp.n_states
+    extra = r_pi.dim() - 1 - len(mdp.batch_shape)
+    gamma = mdp.gamma.reshape((*mdp.batch_shape, *([1] * extra)))
+    gamma = gamma.expand(out_shape[:-1]).reshape(-1, 1)
+    if method == "auto":
+        method = "dense" if s <= _DENSE_MAX_STATES else "gmres"
+    index = index.expand(*out_shape, index.shape[-1]).reshape(-1, s, index.shape[-1])
+    weight = weight.expand(index.shape[:-1] + weight.shape[-1:]).reshape(index.shape)
+    b = r_pi.reshape(-1, s)
+    if method == "dense":
+        p_pi = torch.zeros(b.shape[0], s, s, dtype=torch.float64, device=b.device)
+        p_pi.scatter_add_(-1, index, weight)
+        eye = torch.eye(s, dtype=torch.float64, device=b.device)
+        v = torch.linalg.solve(eye - gamma.unsqueeze(-1) * p_pi, b)
+        return v.reshape(out_shape)
+    matvec = _chain_matvec(index, weight)
+    v = torch.zeros_like(b) if x0 is None else x0.to(torch.float64).reshape(b.shape).clone()
+    if method == "gmres":
+        v, res = _gmres(lambda x: x - gamma * matvec(x), b, v, tol=tol * (1 - gamma.max().item()))
+        if bool((res <= tol).all()):
+            return v.reshape(out_shape)
+        method = "richardson"  # GMRES stagnated (never seen on Garnets): finish with the contraction
+    if method != "richardson":
+        raise ValueError(f"unknown method {method!r}; use auto, dense, gmres or richardson")
+    g = gamma.max().item()
+    bound = tol * (1 - g) / max(g, 1e-300)
+    for _ in range(100_000):
+        v_new = b + gamma * matvec(v)
+        step = (v_new - v).abs().amax()
+        v = v_new
+        if step.item() <= bound:
+            break
+    return v.reshape(out_shape)
+
+
+def q_pi(
+    mdp: TabularMDP,
+    policy: Tensor,
+    reward: Tensor | None = None,
+    *,
+    method: EvalMethod = "auto",
+    tol: float = 1e-11,
+) -> Tensor:
+    """``Q^pi_R = R + gamma P V^pi_R``, ``[*batch, S, A]``."""
+    v = policy_evaluation(mdp, policy, reward, method=method, tol=tol)
+    r = mdp.reward_or(reward).to(torch.float64)
+    return r + mdp._gamma_sa(v) * mdp.expect(v)
+
+
+# --------------------------------------------------------------------------- control
+class Solution(NamedTuple):
+    """``q``: Q*_R ``[*batch, S, A]``; ``policy``: a deterministic optimal policy ``[*batch, S, A]``
+    (one-hot; ties go to the lowest action index); ``iterations``: policy-iteration sweeps."""
+
+    q: Tensor
+    policy: Tensor
+    iterations: int = 0
+
+
+def _first_greedy(q: Tensor) -> Tensor:
+    """Lowest action index inside the greedy set (SPEC section 5 tolerance), one-hot ``[*, S, A]``."""
+    from lfd_torch.setpolicy import greedy_set  # setpolicy builds on this module's output only
+
+    first = greedy_set(q).to(torch.int8).argmax(-1)
+    return torch.nn.functional.one_hot(first, q.shape[-1]).to(torch.float64)
+
+
+def value_iteration(
+    mdp: TabularMDP,
+    reward: Tensor | None = None,
+    *,
+    tol: float = 1e-10,
+    max_iter: int = 100_000,
+    q0: Tensor | None = None,
+) -> Tensor:
+    """``Q*_R`` by ``Q <- T*_R Q`` until ``gamma/(1-gamma) ||Q_k - Q_{k-1}||_inf <= tol``."""
+    r = mdp.reward_or(reward).to(torch.float64)
+    q = torch.zeros_like(r) if q0 is None else q0.to(torch.float64).clone()
+    g = mdp.gamma.max().item()
+    bound = tol * (1 - g) / max(g, 1e-300)
+    for _ in range(max_iter):
+        q_new = t_star(mdp, q, r)
+        step = (q_new - q).abs().amax().item()
+        q = q_new
+        if step <= bound:
+            return q
+    raise RuntimeError(f"value iteration did not reach tol={tol} in {max_iter} sweeps")
+
+
+def policy_iteration(
+    mdp: TabularMDP,
+    reward: Tensor | None = None,
+    *,
+    method: EvalMethod = "auto",
+    tol: float = 1e-11,
+    max_iter: int = 1_000,
+) -> Solution:
+    """Howard's policy iteration, batched: exact evaluation, greedy improvement.
+
+    An action is switched only when it beats the current one by more than the SPEC greedy
+    tolerance, so floating-point ties cannot make it cycle. Converges when no state of any MDP in
+    the batch switches; the returned Q has a max Bellman residual of order ``tol``.
+    """
+    from lfd_torch.setpolicy import greedy_tolerance
+
+    r = mdp.reward_or(reward).to(torch.float64)
+    s, a = mdp.n_states, mdp.n_actions
+    batch = r.shape[:-2]
+    act = torch.zeros(batch + (s,), dtype=torch.int64, device=r.device)
+    v: Tensor | None = None
+    for it in range(1, max_iter + 1):
+        pi = torch.nn.functional.one_hot(act, a).to(torch.float64)
+        v = policy_evaluation(mdp, pi, r, method=method, tol=tol, x0=v)
+        q = r + mdp._gamma_sa(v) * mdp.expect(v)
+        q_cur = q.gather(-1, act.unsqueeze(-1)).squeeze(-1)
+        best_val, best = q.max(-1)
+        switch = best_val > q_cur + greedy_tolerance(q).squeeze(-1)
+        if not bool(switch.any()):
+            return Solution(q, _first_greedy(q), it)
+        act = torch.where(switch, best, act)
+    raise RuntimeError(f"policy iteration did not converge in {max_iter} iterations")
+
+
+def solve(mdp: TabularMDP, reward: Tensor | None = None, **kwargs: object) -> Solution:
+    """``(Q*_R, pi*_R)`` for every MDP of the batch; ``reward`` defaults to ``mdp.reward``.
+
+    Exact: policy iteration with exact evaluation, max Bellman residual far below 1e-8.
+    ``reward`` may carry extra leading dimensions for an unbatched MDP (many rewards at once).
+    """
+    return policy_iteration(mdp, reward, **kwargs)  # type: ignore[arg-type]
+
+
+def q_star(mdp: TabularMDP, reward: Tensor | None = None) -> Tensor:
+    """``Q*_R``, ``[*batch, S, A]``."""
+    return solve(mdp, reward).q
