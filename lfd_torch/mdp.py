@@ -37,6 +37,8 @@ __all__ = [
     "policy_iteration",
     "solve",
     "q_star",
+    "greedy_tolerance",
+    "greedy_set",
 ]
 
 EvalMethod = Literal["auto", "dense", "gmres", "richardson"]
@@ -362,7 +364,15 @@ def _gmres(
                 break
         rhs = torch.zeros(n, m + 1, 1, dtype=b.dtype, device=b.device)
         rhs[:, 0, 0] = beta
-        y = torch.linalg.lstsq(h[:, : m + 1, :m], rhs).solution.squeeze(-1)  # [n, m]
+        # min_y ||beta e1 - H y|| by normal equations with a tiny ridge: deterministic on every
+        # device (CPU lstsq's gelsy is not) and safe for rows that already converged (H = 0).
+        # H is well conditioned here (cond(I - gamma P) <= (1 + gamma) / (1 - gamma)), and the
+        # restarts correct what squaring the condition number loses.
+        hm = h[:, : m + 1, :m]
+        gram = hm.mT @ hm
+        ridge = 1e-14 * gram.diagonal(dim1=-2, dim2=-1).amax(-1).clamp_min(tiny)
+        eye = torch.eye(m, dtype=b.dtype, device=b.device)
+        y = torch.linalg.solve(gram + ridge[:, None, None] * eye, hm.mT @ rhs).squeeze(-1)
         x = x + torch.einsum("nj,jns->ns", y, torch.stack(basis[:m]))
     r = b - apply_a(x)
     return x, r.abs().amax(-1)
@@ -410,7 +420,8 @@ def policy_evaluation(
         v, res = _gmres(lambda x: x - gamma * matvec(x), b, v, tol=tol * (1 - gamma.max().item()))
         if bool((res <= tol).all()):
             return v.reshape(out_shape)
-        method = "richardson"  # GMRES stagnated (never seen on Garnets): finish with the contraction
+        # GMRES stagnated (not seen on Garnets): finish with the contraction, which always converges
+        method = "richardson"
     if method != "richardson":
         raise ValueError(f"unknown method {method!r}; use auto, dense, gmres or richardson")
     g = gamma.max().item()
@@ -448,10 +459,20 @@ class Solution(NamedTuple):
     iterations: int = 0
 
 
-def _first_greedy(q: Tensor) -> Tensor:
-    """Lowest action index inside the greedy set (SPEC section 5 tolerance), one-hot ``[*, S, A]``."""
-    from lfd_torch.setpolicy import greedy_set  # setpolicy builds on this module's output only
+def greedy_tolerance(q: Tensor) -> Tensor:
+    """SPEC section 5: ``tol = 1e-9 * (1 + max |Q|)`` per Q-function, shape ``[*batch, 1, 1]``."""
+    return 1e-9 * (1.0 + q.detach().abs().amax(dim=(-2, -1), keepdim=True))
 
+
+def greedy_set(q: Tensor, tol: Tensor | float | None = None) -> Tensor:
+    """``A*(s) = {a : Q(s, a) >= max_b Q(s, b) - tol}`` as a mask ``[*batch, S, A]``."""
+    q = q.detach()
+    tol = greedy_tolerance(q) if tol is None else tol
+    return q >= q.amax(-1, keepdim=True) - tol
+
+
+def _first_greedy(q: Tensor) -> Tensor:
+    """Lowest action index inside the greedy set, one-hot ``[*, S, A]`` (SPEC section 1)."""
     first = greedy_set(q).to(torch.int8).argmax(-1)
     return torch.nn.functional.one_hot(first, q.shape[-1]).to(torch.float64)
 
@@ -492,8 +513,6 @@ def policy_iteration(
     tolerance, so floating-point ties cannot make it cycle. Converges when no state of any MDP in
     the batch switches; the returned Q has a max Bellman residual of order ``tol``.
     """
-    from lfd_torch.setpolicy import greedy_tolerance
-
     r = mdp.reward_or(reward).to(torch.float64)
     s, a = mdp.n_states, mdp.n_actions
     batch = r.shape[:-2]

@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from lfd_torch.mdp import TabularMDP, solve
+from lfd_torch.mdp import TabularMDP, greedy_set, greedy_tolerance, solve
 
 __all__ = [
     "greedy_tolerance",
@@ -24,18 +24,6 @@ __all__ = [
     "is_safe",
     "is_exact",
 ]
-
-
-def greedy_tolerance(q: Tensor) -> Tensor:
-    """SPEC section 5: ``tol = 1e-9 * (1 + max |Q|)`` per Q-function, shape ``[*batch, 1, 1]``."""
-    return 1e-9 * (1.0 + q.detach().abs().amax(dim=(-2, -1), keepdim=True))
-
-
-def greedy_set(q: Tensor, tol: Tensor | float | None = None) -> Tensor:
-    """``A*(s) = {a : Q(s, a) >= max_b Q(s, b) - tol}`` as a mask ``[*batch, S, A]``."""
-    q = q.detach()
-    tol = greedy_tolerance(q) if tol is None else tol
-    return q >= q.amax(-1, keepdim=True) - tol
 
 
 def greedy_policy(q: Tensor, tol: Tensor | float | None = None) -> Tensor:

@@ -1,0 +1,77 @@
+"""The paper's criterion (Section V-B, SPEC section 6) and the per-Garnet statistics.
+
+``T_A = E_rho |V_E - V_A| / E_rho |V_E|`` with ``V_E = V^{pi_E}_{R_E} = V*_{R_E}`` (the expert is
+optimal for ``R_E``) and ``V_A = V^{pi_A}_{R_E}``, all exact, ``rho`` uniform over states.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lfd_torch.mdp import TabularMDP, policy_evaluation, solve
+from lfd_torch.setpolicy import greedy_policy
+
+__all__ = [
+    "expert_value",
+    "normalized_error",
+    "greedy_policy_of_reward",
+    "normalized_error_of_reward",
+    "per_garnet_stats",
+]
+
+
+def expert_value(mdp: TabularMDP) -> Tensor:
+    """``V_E = V*_{R_E}`` of every MDP in the batch, ``[*batch, S]``."""
+    return solve(mdp).q.amax(-1)
+
+
+def normalized_error(mdp: TabularMDP, policy: Tensor, *, v_expert: Tensor | None = None) -> Tensor:
+    """``T`` of ``policy`` (``[*batch, S, A]`` probabilities) on ``mdp`` with its reward R_E.
+
+    Pass ``v_expert`` (from :func:`expert_value`) to skip re-solving the MDP when many policies
+    are scored on the same Garnet. Returns ``[*batch]``; an unbatched MDP also scores a stack of
+    policies ``[K, S, A]`` at once.
+    """
+    rows = policy.sum(-1)
+    if not torch.isfinite(policy).all() or (policy < 0).any() or (rows - 1).abs().max() > 1e-6:
+        raise ValueError("policy must be [.., S, A] finite probabilities whose rows sum to 1")
+    v_e = expert_value(mdp) if v_expert is None else v_expert
+    v_a = policy_evaluation(mdp, policy.to(torch.float64))
+    return (v_e - v_a).abs().mean(-1) / v_e.abs().mean(-1)
+
+
+def greedy_policy_of_reward(mdp: TabularMDP, reward: Tensor) -> Tensor:
+    """Uniform policy over the greedy set of ``Q*_reward`` (exact, with the true dynamics)."""
+    if not torch.isfinite(reward).all():
+        raise ValueError("reward contains NaN or inf; a learned reward must be finite")
+    return greedy_policy(solve(mdp, reward.to(torch.float64)).q)
+
+
+def normalized_error_of_reward(
+    mdp: TabularMDP, reward: Tensor, *, v_expert: Tensor | None = None
+) -> Tensor:
+    """``T`` of an IRL output: re-optimise ``reward`` exactly, then score its greedy policy.
+
+    A trivial reward (all actions optimal) scores as the uniform random policy (SPEC section 6).
+    """
+    return normalized_error(mdp, greedy_policy_of_reward(mdp, reward), v_expert=v_expert)
+
+
+def per_garnet_stats(t: np.ndarray | Tensor) -> tuple[float, float]:
+    """From ``T[p, q]`` (Garnet p, data set q): the mean over all (p, q) and the paper's
+    ``std_A``, the mean over Garnets of the standard deviation over data sets.
+
+    The std uses ``ddof=1`` (the sample std, as MATLAB's ``std`` in the authors' code); a single
+    data set per Garnet has no spread and gives ``std_A = 0``.
+    """
+    arr = np.asarray(t.detach().cpu() if isinstance(t, Tensor) else t, dtype=np.float64)
+    if arr.ndim != 2 or arr.size == 0:
+        raise ValueError(
+            f"expected T as a non-empty [n_garnets, n_datasets] array, got shape {arr.shape}"
+        )
+    if not np.isfinite(arr).all():
+        raise ValueError("T contains NaN or inf")
+    std = arr.std(axis=1, ddof=1) if arr.shape[1] > 1 else np.zeros(arr.shape[0])
+    return float(arr.mean()), float(std.mean())

@@ -1,0 +1,137 @@
+"""Feature bases as ``torch.nn.Module``s (SPEC section 3).
+
+State features ``psi(s)`` map a batch of states to ``[N, k]``; state-action features are
+``phi(s, a) = psi(s) ⊗ e_a`` (Kronecker product, index ``j * A + a``). States are given as integer
+indices ``[N]``; :class:`RBFFeatures` also takes coordinates ``[N, d]`` (float), so the same basis
+serves tabular models and continuous observations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "StateFeatures",
+    "TabularFeatures",
+    "RBFFeatures",
+    "CoordinateFeatures",
+    "StateActionFeatures",
+    "checkerboard_centres",
+]
+
+
+class StateFeatures(nn.Module):
+    """Base class: ``forward(states) -> [N, dim]``; ``dim`` is the number of features."""
+
+    dim: int
+    n_states: int | None
+
+    def all_states(self) -> Tensor:
+        """``psi`` of every state, ``[S, dim]`` (tabular models only)."""
+        if self.n_states is None:
+            raise ValueError(f"{type(self).__name__} was built without a state count")
+        device = next(iter(self.buffers()), torch.empty(0)).device
+        return self(torch.arange(self.n_states, device=device))
+
+
+class TabularFeatures(StateFeatures):
+    """``psi(s) = one-hot(s)``, dimension N_S; built per batch, never as an S x S table."""
+
+    def __init__(self, n_states: int, *, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__()
+        if n_states < 1:
+            raise ValueError(f"n_states must be >= 1, got {n_states}")
+        self.n_states = self.dim = int(n_states)
+        self.dtype = dtype
+        self.register_buffer("_anchor", torch.empty(0, dtype=dtype), persistent=False)
+
+    def forward(self, states: Tensor) -> Tensor:
+        if states.dtype.is_floating_point:
+            raise TypeError("TabularFeatures takes integer state indices, got floating states")
+        return nn.functional.one_hot(states.long(), self.n_states).to(self._anchor)
+
+
+def checkerboard_centres(coords: np.ndarray | Tensor) -> Tensor:
+    """SPEC decision: the RBF centres are the grid states whose coordinate sum is even."""
+    c = torch.as_tensor(np.asarray(coords))
+    return c[(c.sum(-1) % 2) == 0]
+
+
+class RBFFeatures(StateFeatures):
+    """``psi_j(s) = exp(-||coords[s] - c_j||^2 / sigma_phi)`` (no factor 2, as in the paper).
+
+    Args:
+        coords: ``[S, d]`` grid coordinates of the states (indices map through it).
+        centres: ``[k, d]``; default: :func:`checkerboard_centres` (N_S / 2 of them).
+        sigma: ``sigma_phi`` (SPEC: 1).
+    """
+
+    def __init__(
+        self,
+        coords: np.ndarray | Tensor,
+        *,
+        centres: np.ndarray | Tensor | None = None,
+        sigma: float = 1.0,
+        dtype: torch.dtype = torch.float64,
+    ) -> None:
+        super().__init__()
+        if sigma <= 0:
+            raise ValueError(f"sigma must be > 0, got {sigma}")
+        coords_t = torch.as_tensor(np.asarray(coords), dtype=dtype)
+        if coords_t.dim() != 2:
+            raise ValueError(f"coords must be [S, d], got shape {tuple(coords_t.shape)}")
+        centres_t = checkerboard_centres(coords) if centres is None else centres
+        self.register_buffer("coords", coords_t)
+        self.register_buffer("centres", torch.as_tensor(np.asarray(centres_t), dtype=dtype))
+        self.sigma = float(sigma)
+        self.n_states = coords_t.shape[0]
+        self.dim = self.centres.shape[0]
+
+    def forward(self, states: Tensor) -> Tensor:
+        x = states.to(self.coords) if states.dtype.is_floating_point else self.coords[states]
+        if x.shape[-1] != self.coords.shape[-1]:
+            raise ValueError(
+                f"RBFFeatures expects coordinates of dimension {self.coords.shape[-1]}, "
+                f"got {tuple(states.shape)}"
+            )
+        sq = ((x.unsqueeze(-2) - self.centres) ** 2).sum(-1)
+        return torch.exp(-sq / self.sigma)
+
+
+class CoordinateFeatures(StateFeatures):
+    """``psi(s) = coords[s]`` (raw grid coordinates, e.g. for an MLP Q-network or a tree)."""
+
+    def __init__(self, coords: np.ndarray | Tensor, *, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__()
+        self.register_buffer("coords", torch.as_tensor(np.asarray(coords), dtype=dtype))
+        self.n_states = self.coords.shape[0]
+        self.dim = self.coords.shape[1]
+
+    def forward(self, states: Tensor) -> Tensor:
+        return states.to(self.coords) if states.dtype.is_floating_point else self.coords[states]
+
+
+class StateActionFeatures(nn.Module):
+    """``phi(s, a) = psi(s) ⊗ e_a``, dimension ``psi.dim * n_actions``.
+
+    ``forward(states)`` gives every action's features ``[N, A, dim]``;
+    ``forward(states, actions)`` gives ``[N, dim]`` for the chosen actions.
+    """
+
+    def __init__(self, psi: StateFeatures, n_actions: int) -> None:
+        super().__init__()
+        if n_actions < 1:
+            raise ValueError(f"n_actions must be >= 1, got {n_actions}")
+        self.psi = psi
+        self.n_actions = int(n_actions)
+        self.dim = psi.dim * self.n_actions
+
+    def forward(self, states: Tensor, actions: Tensor | None = None) -> Tensor:
+        f = self.psi(states)  # [N, k]
+        eye = torch.eye(self.n_actions, dtype=f.dtype, device=f.device)
+        every = (f.unsqueeze(-2).unsqueeze(-1) * eye.unsqueeze(-2)).flatten(-2)  # [N, A, k*A]
+        if actions is None:
+            return every
+        return every.gather(-2, actions.long().view(-1, 1, 1).expand(-1, 1, self.dim)).squeeze(-2)
