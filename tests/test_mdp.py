@@ -54,7 +54,9 @@ def test_hand_computed_uniform_policy_value() -> None:
     uniform = torch.full((2, 2), 0.5, dtype=torch.float64)
     for method in ("dense", "gmres", "richardson"):
         v = M.policy_evaluation(two_state_mdp(), uniform, method=method)
-        torch.testing.assert_close(v, torch.tensor([0.5, 1.5], dtype=torch.float64), atol=1e-10, rtol=0)
+        torch.testing.assert_close(
+            v, torch.tensor([0.5, 1.5], dtype=torch.float64), atol=1e-10, rtol=0
+        )
 
 
 @st.composite
@@ -113,7 +115,9 @@ def test_solve_matches_dense_numpy_and_has_tiny_residual(rng: np.random.Generato
 
 
 @pytest.mark.parametrize("method", ["dense", "gmres", "richardson"])
-def test_evaluation_methods_agree_on_a_large_sparse_mdp(rng: np.random.Generator, method: str) -> None:
+def test_evaluation_methods_agree_on_a_large_sparse_mdp(
+    rng: np.random.Generator, method: str
+) -> None:
     mdp = random_mdp(rng, 600, 3, 4)  # above the dense threshold: auto uses GMRES
     pi = torch.as_tensor(rng.dirichlet(np.ones(3), size=600))
     v_ref = np.linalg.solve(
@@ -155,7 +159,9 @@ def test_cpu_float64_is_deterministic(rng: np.random.Generator) -> None:
 
 def test_ties_go_to_the_lowest_action() -> None:
     # Every action is identical: the whole action set is optimal, the policy picks action 0.
-    mdp = TabularMDP(torch.zeros(3, 4, 1, dtype=torch.long), torch.ones(3, 4, 1), torch.ones(3, 4), 0.9)
+    mdp = TabularMDP(
+        torch.zeros(3, 4, 1, dtype=torch.long), torch.ones(3, 4, 1), torch.ones(3, 4), 0.9
+    )
     _, policy, _ = M.solve(mdp)
     assert torch.equal(policy.argmax(-1), torch.zeros(3, dtype=torch.long))
 

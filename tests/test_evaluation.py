@@ -1,0 +1,82 @@
+"""The criterion T (SPEC section 6) against dense numpy solves and hand-computed statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lfd_torch import evaluation as E
+from lfd_torch import mdp as M
+from lfd_torch.mdp import TabularMDP
+from tests.conftest import random_mdp
+
+
+def garnet_like(rng: np.random.Generator, batch: tuple[int, ...] = ()) -> TabularMDP:
+    """A random MDP with a sparse 0/1 state reward, as a Garnet has (positive V_E)."""
+    base = random_mdp(rng, 30, 4, 3, batch=batch)
+    reward = np.zeros((*batch, 30, 4))
+    reward[..., rng.choice(30, 3, replace=False), :] = 1.0
+    return base.with_reward(torch.as_tensor(reward))
+
+
+def dense_value(mdp: TabularMDP, policy: np.ndarray) -> np.ndarray:
+    p = mdp.dense_transitions().numpy()
+    p_pi = np.einsum("sa,sat->st", policy, p)
+    r_pi = (policy * mdp.reward.numpy()).sum(-1)
+    return np.linalg.solve(np.eye(mdp.n_states) - float(mdp.gamma) * p_pi, r_pi)
+
+
+def test_expert_scores_zero(rng: np.random.Generator) -> None:
+    mdp = garnet_like(rng)
+    assert E.normalized_error(mdp, M.solve(mdp).policy).item() == pytest.approx(0, abs=1e-12)
+    assert E.normalized_error_of_reward(mdp, mdp.reward).item() == pytest.approx(0, abs=1e-12)
+
+
+def test_uniform_policy_matches_a_dense_numpy_solve(rng: np.random.Generator) -> None:
+    mdp = garnet_like(rng)
+    uniform = np.full((30, 4), 0.25)
+    q = mdp.reward.numpy().copy()
+    for _ in range(3000):  # V* by dense value iteration, independent of lfd_torch's solvers
+        q = mdp.reward.numpy() + float(mdp.gamma) * mdp.dense_transitions().numpy() @ q.max(1)
+    v_e, v_u = q.max(1), dense_value(mdp, uniform)
+    expected = np.abs(v_e - v_u).mean() / np.abs(v_e).mean()
+    got = E.normalized_error(mdp, torch.as_tensor(uniform)).item()
+    assert got == pytest.approx(expected, rel=1e-10)
+    assert 0 < got < 1
+    # A trivial reward makes every action optimal: it scores exactly as the uniform policy.
+    zero = E.normalized_error_of_reward(mdp, torch.zeros(30, 4, dtype=torch.float64)).item()
+    assert zero == pytest.approx(expected, rel=1e-10)
+
+
+def test_batched_criterion_equals_the_loop(rng: np.random.Generator) -> None:
+    mdp = garnet_like(rng, batch=(4,))
+    policies = torch.as_tensor(rng.dirichlet(np.ones(4), size=(4, 30)))
+    t = E.normalized_error(mdp, policies)
+    rewards = torch.as_tensor(rng.normal(size=(4, 30, 4)))
+    t_r = E.normalized_error_of_reward(mdp, rewards)
+    for i in range(4):
+        assert t[i].item() == pytest.approx(
+            E.normalized_error(mdp[i], policies[i]).item(), rel=1e-10
+        )
+        assert t_r[i].item() == pytest.approx(
+            E.normalized_error_of_reward(mdp[i], rewards[i]).item(), rel=1e-10
+        )
+
+
+def test_invalid_inputs_are_rejected(rng: np.random.Generator) -> None:
+    mdp = garnet_like(rng)
+    with pytest.raises(ValueError, match="rows sum to 1"):
+        E.normalized_error(mdp, torch.full((30, 4), 0.5, dtype=torch.float64))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        E.normalized_error_of_reward(mdp, torch.full((30, 4), float("nan"), dtype=torch.float64))
+
+
+def test_per_garnet_stats_by_hand() -> None:
+    # Garnet 0: T = 1, 3 (mean 2, sample std sqrt(2)); Garnet 1: T = 2, 2 (std 0).
+    mean, std = E.per_garnet_stats(np.array([[1.0, 3.0], [2.0, 2.0]]))
+    assert mean == pytest.approx(2.0)
+    assert std == pytest.approx(np.sqrt(2.0) / 2)
+    assert E.per_garnet_stats(np.array([[0.5], [1.5]])) == (1.0, 0.0)
+    with pytest.raises(ValueError, match="n_garnets, n_datasets"):
+        E.per_garnet_stats(np.array([1.0, 2.0]))
