@@ -1,0 +1,67 @@
+"""TensorBoard logging: tag names (grouped by prefix, CleanRL style), scalars and hparams."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Mapping
+from typing import Any
+
+__all__ = ["TAGS", "RunLogger"]
+
+# The tags lfd_torch writes, and what each means (the README's table is generated from this).
+TAGS: dict[str, str] = {
+    "loss/total": "training objective: data term + weighted constraints",
+    "loss/margin": "large-margin classification loss on the expert pairs D_CE",
+    "loss/constraint": "weighted sum of the reward constraints (RCAL: lambda * mean |J*Q|)",
+    "train/expert_accuracy": "probability that the greedy policy picks the expert's action on D_E",
+    "train/grad_norm": "norm of the (sub)gradient of the objective",
+    "eval/T": "the paper's criterion T of the current policy on the true model (lower is better)",
+}
+
+
+class RunLogger:
+    """A thin wrapper over ``torch.utils.tensorboard.SummaryWriter`` (created lazily).
+
+    ``logdir=None`` makes every call a no-op, so trainers log unconditionally.
+    """
+
+    def __init__(self, logdir: str | os.PathLike[str] | None) -> None:
+        self.logdir = None if logdir is None else os.fspath(logdir)
+        self._writer: Any = None
+
+    @property
+    def writer(self) -> Any:
+        if self._writer is None and self.logdir is not None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(self.logdir)
+        return self._writer
+
+    def scalar(self, tag: str, value: float, step: int) -> None:
+        if self.writer is not None:
+            self.writer.add_scalar(tag, float(value), step)
+
+    def scalars(self, values: Mapping[str, float], step: int) -> None:
+        for tag, value in values.items():
+            self.scalar(tag, value, step)
+
+    def hparams(self, config: Mapping[str, Any], metrics: Mapping[str, float]) -> None:
+        """hparams with a non-empty metric dict (stable-baselines3's habit), so TensorBoard's
+        HPARAMS tab can rank runs by T."""
+        if self.writer is None:
+            return
+        if not metrics:
+            raise ValueError("hparams need at least one metric (e.g. {'hparam/T': T})")
+        flat = {
+            k: v if isinstance(v, int | float | str | bool) else json.dumps(v)
+            for k, v in config.items()
+            if v is not None
+        }
+        self.writer.add_hparams(flat, dict(metrics), run_name=".")
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.flush()
+            self._writer.close()
+            self._writer = None

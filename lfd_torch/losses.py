@@ -1,0 +1,57 @@
+"""Losses as pure functions (paper, Section IV-C; SPEC section 7).
+
+All are differentiable through autograd; the max inside each is handled as a subgradient.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from lfd_torch.mdp import TabularMDP, j_star
+from lfd_torch.setpolicy import greedy_policy
+
+__all__ = [
+    "margin_matrix",
+    "large_margin",
+    "sampled_bellman_residual",
+    "sampled_bellman_l1",
+    "exact_bellman_l1",
+    "expected_accuracy",
+]
+
+
+def margin_matrix(actions: Tensor, n_actions: int, margin: float = 1.0) -> Tensor:
+    """``l(s_i, a, a_i) = margin`` if ``a != a_i`` else 0, ``[N, A]``."""
+    return margin * (1.0 - torch.nn.functional.one_hot(actions.long(), n_actions).to(torch.float64))
+
+
+def large_margin(scores: Tensor, actions: Tensor, margin: float = 1.0) -> Tensor:
+    """``(1/N) sum_i [max_a (Q(s_i, a) + l(s_i, a, a_i)) - Q(s_i, a_i)]`` (SPEC section 7)."""
+    if scores.shape[0] == 0:
+        raise ValueError("the large-margin loss needs at least one expert sample")
+    l_mat = margin_matrix(actions, scores.shape[-1], margin).to(scores.dtype)
+    chosen = scores.gather(-1, actions.long().unsqueeze(-1)).squeeze(-1)
+    return ((scores + l_mat).amax(-1) - chosen).mean()
+
+
+def sampled_bellman_residual(q_sa: Tensor, next_scores: Tensor, gamma: float | Tensor) -> Tensor:
+    """``r_j = Q(s_j, a_j) - gamma max_b Q(s'_j, b)`` per transition: the sampled ``J*Q``."""
+    return q_sa - gamma * next_scores.amax(-1)
+
+
+def sampled_bellman_l1(q_sa: Tensor, next_scores: Tensor, gamma: float | Tensor) -> Tensor:
+    """RCAL's proxy without the model: ``(1/N_R) sum_j |Q(s_j,a_j) - gamma max_b Q(s'_j,b)|``."""
+    return sampled_bellman_residual(q_sa, next_scores, gamma).abs().mean()
+
+
+def exact_bellman_l1(mdp: TabularMDP, q_table: Tensor) -> Tensor:
+    """RCAL's penalty with the model: ``mean_{s,a} |J*Q(s, a)|`` (nu uniform), per MDP."""
+    return j_star(mdp, q_table).abs().mean(dim=(-2, -1))
+
+
+def expected_accuracy(scores: Tensor, actions: Tensor) -> float:
+    """Mean probability that the greedy policy (uniform over the greedy set) picks the expert's
+    action: 1 only when every expert action is the unique greedy action of its state."""
+    pi = greedy_policy(scores.detach().to(torch.float64))
+    return float(pi.gather(-1, actions.long().unsqueeze(-1)).mean())

@@ -1,0 +1,310 @@
+"""The trainer base class: one optimisation loop, many small algorithms (template method).
+
+:meth:`Trainer.fit` owns seeding, device, the loop, the optimiser, logging, the progress bar,
+early stopping and keeping the best iterate. An algorithm overrides at most three hooks:
+
+- :meth:`Trainer.build_score` -- the score function to optimise (or a fitted nonparametric one);
+- :meth:`Trainer.data_loss` -- the data term, e.g. the large-margin loss on D_CE;
+- :meth:`Trainer.finish` -- what to make of the final score function (a reward, for IRL).
+
+Reward constraints (:mod:`trainers.constraints`) are added to the data term with their weights.
+An algorithm sees a :class:`~lfd_torch.mdp.TabularMDP` (or ``None`` when the dynamics are unknown)
+and :class:`~lfd_torch.data.Transitions`, never a Garnet.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from lfd_torch.data import Transitions
+from lfd_torch.logging import RunLogger
+from lfd_torch.losses import expected_accuracy
+from lfd_torch.mdp import TabularMDP
+from lfd_torch.scores import ScoreFunction, greedy_policy_of_score
+
+if TYPE_CHECKING:
+    from trainers.constraints import RewardConstraint
+
+__all__ = ["Batch", "FitResult", "NormalizedSubgradient", "Trainer", "seed_everything"]
+
+OptimizerName = Literal["subgradient", "adam"]
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    """The one seeding helper: seeds torch's global RNG and returns a dedicated generator."""
+    torch.manual_seed(seed)
+    return torch.Generator().manual_seed(seed)
+
+
+@dataclass(frozen=True)
+class Batch:
+    """What an algorithm learns from.
+
+    ``expert`` is D_E (its (s, a) pairs are D_CE); ``transitions`` is D_R = D_E ∪ D_NE;
+    ``gamma`` the discount the learner assumes; ``n_states`` is known for tabular problems.
+    """
+
+    expert: Transitions
+    transitions: Transitions
+    n_actions: int
+    gamma: float
+    n_states: int | None = None
+
+    def to(self, device: torch.device | str) -> Batch:
+        return Batch(
+            self.expert.to(device),
+            self.transitions.to(device),
+            self.n_actions,
+            self.gamma,
+            self.n_states,
+        )
+
+
+@dataclass
+class FitResult:
+    """A trained learner: its score function, the greedy policy ``[S, A]`` (tabular problems),
+    the reward it implies or learned ``[S, A]`` (IRL algorithms), final metrics and the history
+    of logged values."""
+
+    score: nn.Module | None
+    policy: Tensor | None
+    reward: Tensor | None = None
+    metrics: dict[str, float] = field(default_factory=dict)
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+class NormalizedSubgradient(torch.optim.Optimizer):
+    """The authors' optimiser (SPEC section 7): ``theta <- theta - alpha_t g / ||g||`` with
+    ``alpha_t = scale / (t + 1)``; ``||g||`` is the norm over all parameters together."""
+
+    def __init__(self, params: Iterable[Tensor], *, scale: float = 3.0) -> None:
+        if scale <= 0:
+            raise ValueError(f"scale must be > 0, got {scale}")
+        super().__init__(params, {"scale": scale})
+        self.t = 0
+
+    @torch.no_grad()
+    def step(self, closure: Callable[[], float] | None = None) -> None:  # type: ignore[override]
+        grads = [p.grad for g in self.param_groups for p in g["params"] if p.grad is not None]
+        norm = torch.sqrt(sum((gr.double() ** 2).sum() for gr in grads)) if grads else 0.0
+        if float(norm) > 0:
+            for group in self.param_groups:
+                alpha = group["scale"] / (self.t + 1)
+                for p in group["params"]:
+                    if p.grad is not None:
+                        p.add_(p.grad, alpha=-alpha / float(norm))
+        self.t += 1
+
+
+class Trainer:
+    """Base class of every learner. Keyword-only configuration; call :meth:`fit`.
+
+    Args:
+        score: the score function to train (a :class:`~lfd_torch.scores.ScoreFunction`); an
+            algorithm may build its own in :meth:`build_score` instead.
+        constraints: ``(constraint, weight)`` pairs added to the data term.
+        steps: optimisation steps (full batch).
+        optimizer: ``subgradient`` (the authors' normalised schedule; ``lr`` scales it, default
+            3) or ``adam`` (``lr`` default 1e-2).
+        margin: the large-margin ``l`` (SPEC: 1).
+        patience: stop when the objective has not improved for this many steps (off: None).
+        seed: seeds torch (and the algorithm's own generators).
+        device: where tensors live; the model, data and MDP are moved there.
+        logger: a :class:`~lfd_torch.logging.RunLogger` (TensorBoard) or None.
+        progress: tqdm bar; None shows it only on a TTY.
+        eval_every: call the ``evaluate`` callback every this many steps (and at the end).
+        log_every: log the losses every this many steps.
+    """
+
+    name: ClassVar[str] = "trainer"
+
+    def __init__(
+        self,
+        *,
+        score: ScoreFunction | None = None,
+        constraints: Sequence[tuple[RewardConstraint, float]] = (),
+        steps: int = 300,
+        optimizer: OptimizerName = "subgradient",
+        lr: float | None = None,
+        margin: float = 1.0,
+        patience: int | None = None,
+        seed: int = 0,
+        device: torch.device | str = "cpu",
+        logger: RunLogger | None = None,
+        progress: bool | None = None,
+        eval_every: int = 50,
+        log_every: int = 10,
+    ) -> None:
+        if steps < 0:
+            raise ValueError(f"steps must be >= 0, got {steps}")
+        if optimizer not in ("subgradient", "adam"):
+            raise ValueError(f"optimizer must be 'subgradient' or 'adam', got {optimizer!r}")
+        for item in constraints:
+            if not (isinstance(item, tuple) and len(item) == 2):
+                raise TypeError("constraints must be (RewardConstraint, weight) pairs")
+        self.score = score
+        self.constraints = list(constraints)
+        self.steps = steps
+        self.optimizer = optimizer
+        self.lr = lr
+        self.margin = margin
+        self.patience = patience
+        self.seed = seed
+        self.device = torch.device(device)
+        self.logger = logger or RunLogger(None)
+        self.progress = progress
+        self.eval_every = eval_every
+        self.log_every = log_every
+        self.generator = torch.Generator()
+        self.log_offset = 0
+
+    # ------------------------------------------------------------------ hooks
+    def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module:
+        """Hook 1: the score function to optimise. Default: the ``score`` given at init."""
+        if self.score is None:
+            raise ValueError(f"{type(self).__name__} needs a score function: pass score=...")
+        return self.score
+
+    def data_loss(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
+        """Hook 2: the data term of the objective (logged as ``loss/margin``)."""
+        raise NotImplementedError(f"{type(self).__name__} must implement data_loss")
+
+    def finish(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> FitResult:
+        """Hook 3: the result. Default: the score function and its greedy policy."""
+        policy = greedy_policy_of_score(score, batch.n_states) if batch.n_states else None
+        return FitResult(score=score, policy=policy)
+
+    # ------------------------------------------------------------------ the loop
+    def objective(
+        self, score: nn.Module, batch: Batch, mdp: TabularMDP | None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``(total, data term, weighted constraints)``."""
+        data = self.data_loss(score, batch, mdp)
+        constraint = torch.zeros((), dtype=data.dtype, device=data.device)
+        for c, weight in self.constraints:
+            if weight != 0:
+                constraint = constraint + weight * c.penalty(score, batch, mdp).to(data.dtype)
+        return data + constraint, data, constraint
+
+    def _make_optimizer(self, params: list[Tensor]) -> torch.optim.Optimizer:
+        if self.optimizer == "adam":
+            return torch.optim.Adam(params, lr=1e-2 if self.lr is None else self.lr)
+        return NormalizedSubgradient(params, scale=3.0 if self.lr is None else self.lr)
+
+    def fit(
+        self,
+        batch: Batch,
+        *,
+        mdp: TabularMDP | None = None,
+        evaluate: Callable[[Tensor], dict[str, float]] | None = None,
+    ) -> FitResult:
+        """Train on ``batch``; ``mdp`` is the model when the dynamics are known (else None).
+
+        ``evaluate(policy) -> {"T": ...}`` scores a greedy policy on the true model (logged as
+        ``eval/...``); the learner never sees what it uses. Keeps the iterate of the smallest
+        objective (the authors keep the smallest subgradient norm; the best objective reaches a
+        loss at least as low, which is what SPEC section 7 asks of an optimiser).
+        """
+        start = time.perf_counter()
+        self.generator = seed_everything(self.seed)
+        self.log_offset = 0  # build_score may move it (a warm start logs its own steps first)
+        batch = batch.to(self.device)
+        mdp = None if mdp is None else mdp.to(self.device)
+        score = self.build_score(batch, mdp).to(self.device)
+        params = [p for p in score.parameters() if p.requires_grad]
+        history: list[dict[str, float]] = []
+        if params and self.steps > 0:
+            self._optimise(score, params, batch, mdp, evaluate, history, self.log_offset)
+        result = self.finish(score, batch, mdp)
+        result.history = history + result.history
+        if batch.n_states:
+            scores = score(batch.expert.states) if result.score is not None else None
+            if scores is not None:
+                result.metrics["train_accuracy"] = expected_accuracy(scores, batch.expert.actions)
+        if evaluate is not None and result.policy is not None:
+            final = evaluate(result.policy)
+            result.metrics.update(final)
+            self.logger.scalars(
+                {f"eval/{k}": v for k, v in final.items()}, self.log_offset + self.steps
+            )
+        result.metrics["seconds"] = time.perf_counter() - start
+        return result
+
+    def _optimise(
+        self,
+        score: nn.Module,
+        params: list[Tensor],
+        batch: Batch,
+        mdp: TabularMDP | None,
+        evaluate: Callable[[Tensor], dict[str, float]] | None,
+        history: list[dict[str, float]],
+        step_offset: int,
+    ) -> None:
+        opt = self._make_optimizer(params)
+        best_loss, best_state, since_best = math.inf, copy.deepcopy(score.state_dict()), 0
+        show = self.progress if self.progress is not None else sys.stderr.isatty()
+        bar = tqdm(range(self.steps), desc=self.name, disable=not show, leave=False)
+        for t in bar:
+            opt.zero_grad(set_to_none=True)
+            total, data, constraint = self.objective(score, batch, mdp)
+            if not torch.isfinite(total):
+                raise FloatingPointError(
+                    f"{self.name}: the objective became {total.item()} at step {t}; "
+                    "lower the learning rate or the constraint weights"
+                )
+            total.backward()
+            value = total.item()
+            # the objective at the current iterate is known before the step: keep the best
+            if value < best_loss - 1e-12 * max(1.0, abs(best_loss)):
+                best_loss, best_state, since_best = value, copy.deepcopy(score.state_dict()), 0
+            else:
+                since_best += 1
+            grad_norm = math.sqrt(
+                sum(float((p.grad.double() ** 2).sum()) for p in params if p.grad is not None)
+            )
+            if t % self.log_every == 0 or t == self.steps - 1:
+                row = {
+                    "step": float(step_offset + t),
+                    "loss/total": value,
+                    "loss/margin": data.item(),
+                    "loss/constraint": constraint.item(),
+                    "train/grad_norm": grad_norm,
+                }
+                if batch.n_states:
+                    with torch.no_grad():
+                        row["train/expert_accuracy"] = expected_accuracy(
+                            score(batch.expert.states), batch.expert.actions
+                        )
+                history.append(row)
+                self.logger.scalars({k: v for k, v in row.items() if k != "step"}, step_offset + t)
+                bar.set_postfix(loss=f"{value:.4f}")
+            if evaluate is not None and batch.n_states and t % self.eval_every == 0 and t > 0:
+                metrics = evaluate(greedy_policy_of_score(score, batch.n_states))
+                self.logger.scalars({f"eval/{k}": v for k, v in metrics.items()}, step_offset + t)
+            if self.patience is not None and since_best >= self.patience:
+                break
+            opt.step()
+        else:
+            # the iterate after the last step has not been scored yet
+            with torch.no_grad():
+                value = self.objective(score, batch, mdp)[0].item()
+            if value < best_loss - 1e-12 * max(1.0, abs(best_loss)):
+                best_loss, best_state = value, copy.deepcopy(score.state_dict())
+        bar.close()
+        score.load_state_dict(best_state)
+
+
+def as_numpy(x: Tensor | np.ndarray | Any) -> np.ndarray:
+    """Detach a tensor to a CPU numpy array (for sklearn)."""
+    return x.detach().cpu().numpy() if isinstance(x, Tensor) else np.asarray(x)
