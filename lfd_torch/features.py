@@ -17,6 +17,7 @@ __all__ = [
     "TabularFeatures",
     "RBFFeatures",
     "CoordinateFeatures",
+    "ObservationFeatures",
     "StateActionFeatures",
     "checkerboard_centres",
 ]
@@ -55,7 +56,7 @@ class TabularFeatures(StateFeatures):
 
 def checkerboard_centres(coords: np.ndarray | Tensor) -> Tensor:
     """SPEC decision: the RBF centres are the grid states whose coordinate sum is even."""
-    c = torch.as_tensor(np.asarray(coords))
+    c = torch.as_tensor(np.array(coords))
     return c[(c.sum(-1) % 2) == 0]
 
 
@@ -79,12 +80,12 @@ class RBFFeatures(StateFeatures):
         super().__init__()
         if sigma <= 0:
             raise ValueError(f"sigma must be > 0, got {sigma}")
-        coords_t = torch.as_tensor(np.asarray(coords), dtype=dtype)
+        coords_t = torch.as_tensor(np.array(coords), dtype=dtype)
         if coords_t.dim() != 2:
             raise ValueError(f"coords must be [S, d], got shape {tuple(coords_t.shape)}")
         centres_t = checkerboard_centres(coords) if centres is None else centres
         self.register_buffer("coords", coords_t)
-        self.register_buffer("centres", torch.as_tensor(np.asarray(centres_t), dtype=dtype))
+        self.register_buffer("centres", torch.as_tensor(np.array(centres_t), dtype=dtype))
         self.sigma = float(sigma)
         self.n_states = coords_t.shape[0]
         self.dim = self.centres.shape[0]
@@ -105,12 +106,28 @@ class CoordinateFeatures(StateFeatures):
 
     def __init__(self, coords: np.ndarray | Tensor, *, dtype: torch.dtype = torch.float64) -> None:
         super().__init__()
-        self.register_buffer("coords", torch.as_tensor(np.asarray(coords), dtype=dtype))
+        self.register_buffer("coords", torch.as_tensor(np.array(coords), dtype=dtype))
         self.n_states = self.coords.shape[0]
         self.dim = self.coords.shape[1]
 
     def forward(self, states: Tensor) -> Tensor:
         return states.to(self.coords) if states.dtype.is_floating_point else self.coords[states]
+
+
+class ObservationFeatures(StateFeatures):
+    """``psi(x) = x`` for observation vectors ``[N, dim]`` of an env without a tabular model."""
+
+    def __init__(self, dim: int, *, dtype: torch.dtype = torch.float64) -> None:
+        super().__init__()
+        self.dim, self.n_states, self.dtype = int(dim), None, dtype
+
+    def forward(self, states: Tensor) -> Tensor:
+        if not states.dtype.is_floating_point or states.shape[-1] != self.dim:
+            raise ValueError(
+                f"ObservationFeatures expects float observations [N, {self.dim}], "
+                f"got {states.dtype} {tuple(states.shape)}"
+            )
+        return states.to(self.dtype)
 
 
 class StateActionFeatures(nn.Module):

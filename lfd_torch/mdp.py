@@ -325,55 +325,71 @@ def _chain_matvec(index: Tensor, weight: Tensor) -> Callable[[Tensor], Tensor]:
     return matvec
 
 
+def _hessenberg_lstsq(h: Tensor, beta: Tensor) -> tuple[Tensor, Tensor]:
+    """``y = argmin ||beta e1 - H y||`` for a batch of ``[m + 1, m]`` Hessenbergs; also the
+    residual norm. Normal equations with a tiny ridge: deterministic on every device (CPU
+    lstsq's gelsy is not) and safe for rows that already converged (H = 0). H is well
+    conditioned here (cond(I - gamma P) <= (1 + gamma) / (1 - gamma)), and the restarts correct
+    what squaring the condition number loses."""
+    m = h.shape[-1]
+    rhs = torch.zeros(h.shape[0], m + 1, 1, dtype=h.dtype, device=h.device)
+    rhs[:, 0, 0] = beta
+    gram = h.mT @ h
+    tiny = torch.finfo(h.dtype).tiny
+    ridge = 1e-14 * gram.diagonal(dim1=-2, dim2=-1).amax(-1).clamp_min(tiny)
+    eye = torch.eye(m, dtype=h.dtype, device=h.device)
+    y = torch.linalg.solve(gram + ridge[:, None, None] * eye, h.mT @ rhs)
+    return y.squeeze(-1), (rhs - h @ y).squeeze(-1).norm(dim=-1)
+
+
 def _gmres(
     apply_a: Callable[[Tensor], Tensor],
     b: Tensor,
     x0: Tensor,
     *,
     tol: float,
-    restart: int = 40,
+    restart: int = 20,
+    check_every: int = 5,
     max_restarts: int = 200,
 ) -> tuple[Tensor, Tensor]:
     """Batched restarted GMRES for ``A x = b`` (rows of ``b`` are independent systems).
 
-    Stops when every row's max-norm residual is below ``tol``. Returns ``(x, residual_inf)``.
+    Classical Gram-Schmidt applied twice (CGS2: as stable as modified Gram-Schmidt, but two
+    batched matrix products a step instead of a Python loop). Every ``check_every`` steps the
+    small least-squares problem is solved and the cycle ends once every row's residual 2-norm
+    (an upper bound of its max-norm) is below ``tol``. Returns ``(x, residual_inf)``.
     """
     x = x0.clone()
-    n = b.shape[0]
+    n, s = b.shape
     tiny = torch.finfo(b.dtype).tiny
+    basis = torch.zeros(n, restart + 1, s, dtype=b.dtype, device=b.device)
     for _ in range(max_restarts):
         r = b - apply_a(x)
         res_inf = r.abs().amax(-1)
         if bool((res_inf <= tol).all()):
             return x, res_inf
         beta = r.norm(dim=-1)
-        basis = [r / beta.clamp_min(tiny).unsqueeze(-1)]
+        basis[:, 0] = r / beta.clamp_min(tiny).unsqueeze(-1)
         h = torch.zeros(n, restart + 1, restart, dtype=b.dtype, device=b.device)
         m = restart
         for j in range(restart):
-            w = apply_a(basis[j])
-            for i in range(j + 1):  # modified Gram-Schmidt
-                hij = (w * basis[i]).sum(-1)
-                h[:, i, j] = hij
-                w = w - hij.unsqueeze(-1) * basis[i]
+            w = apply_a(basis[:, j])
+            v = basis[:, : j + 1]  # [n, j+1, S]
+            c1 = (v @ w.unsqueeze(-1)).squeeze(-1)
+            w = w - (c1.unsqueeze(-2) @ v).squeeze(-2)
+            c2 = (v @ w.unsqueeze(-1)).squeeze(-1)
+            w = w - (c2.unsqueeze(-2) @ v).squeeze(-2)
+            h[:, : j + 1, j] = c1 + c2
             hn = w.norm(dim=-1)
             h[:, j + 1, j] = hn
-            basis.append(w / hn.clamp_min(tiny).unsqueeze(-1))
-            if bool((hn <= 1e-14 * beta.clamp_min(tiny)).all()):  # happy breakdown everywhere
-                m = j + 1
-                break
-        rhs = torch.zeros(n, m + 1, 1, dtype=b.dtype, device=b.device)
-        rhs[:, 0, 0] = beta
-        # min_y ||beta e1 - H y|| by normal equations with a tiny ridge: deterministic on every
-        # device (CPU lstsq's gelsy is not) and safe for rows that already converged (H = 0).
-        # H is well conditioned here (cond(I - gamma P) <= (1 + gamma) / (1 - gamma)), and the
-        # restarts correct what squaring the condition number loses.
-        hm = h[:, : m + 1, :m]
-        gram = hm.mT @ hm
-        ridge = 1e-14 * gram.diagonal(dim1=-2, dim2=-1).amax(-1).clamp_min(tiny)
-        eye = torch.eye(m, dtype=b.dtype, device=b.device)
-        y = torch.linalg.solve(gram + ridge[:, None, None] * eye, hm.mT @ rhs).squeeze(-1)
-        x = x + torch.einsum("nj,jns->ns", y, torch.stack(basis[:m]))
+            basis[:, j + 1] = w / hn.clamp_min(tiny).unsqueeze(-1)
+            if (j + 1) % check_every == 0 and j + 1 < restart:
+                _, est = _hessenberg_lstsq(h[:, : j + 2, : j + 1], beta)
+                if bool((est <= 0.5 * tol).all()):
+                    m = j + 1
+                    break
+        y, _ = _hessenberg_lstsq(h[:, : m + 1, :m], beta)
+        x = x + (y.unsqueeze(-2) @ basis[:, :m]).squeeze(-2)
     r = b - apply_a(x)
     return x, r.abs().amax(-1)
 
@@ -505,27 +521,37 @@ def policy_iteration(
     *,
     method: EvalMethod = "auto",
     tol: float = 1e-11,
+    loose_tol: float = 1e-6,
     max_iter: int = 1_000,
 ) -> Solution:
     """Howard's policy iteration, batched: exact evaluation, greedy improvement.
 
     An action is switched only when it beats the current one by more than the SPEC greedy
-    tolerance, so floating-point ties cannot make it cycle. Converges when no state of any MDP in
-    the batch switches; the returned Q has a max Bellman residual of order ``tol``.
+    tolerance, so floating-point ties cannot make it cycle. While the policy still changes, the
+    iterative evaluations stop at ``loose_tol`` and an action is switched only when its gain
+    exceeds twice that error bound too (so an inexact sweep never switches on noise); once no
+    action switches, the evaluation is tightened to ``tol`` and the check repeated. Converges when
+    no state of any MDP in the batch switches under the tight evaluation; the returned Q then has a
+    max Bellman residual of order ``tol``.
     """
     r = mdp.reward_or(reward).to(torch.float64)
     s, a = mdp.n_states, mdp.n_actions
     batch = r.shape[:-2]
     act = torch.zeros(batch + (s,), dtype=torch.int64, device=r.device)
     v: Tensor | None = None
+    eval_tol = max(tol, loose_tol)
     for it in range(1, max_iter + 1):
         pi = torch.nn.functional.one_hot(act, a).to(torch.float64)
-        v = policy_evaluation(mdp, pi, r, method=method, tol=tol, x0=v)
+        v = policy_evaluation(mdp, pi, r, method=method, tol=eval_tol, x0=v)
         q = r + mdp._gamma_sa(v) * mdp.expect(v)
         q_cur = q.gather(-1, act.unsqueeze(-1)).squeeze(-1)
         best_val, best = q.max(-1)
-        switch = best_val > q_cur + greedy_tolerance(q).squeeze(-1)
+        margin = greedy_tolerance(q).squeeze(-1) + (2 * eval_tol if eval_tol > tol else 0.0)
+        switch = best_val > q_cur + margin
         if not bool(switch.any()):
+            if eval_tol > tol:
+                eval_tol = tol  # the policy looks stable: confirm it with an exact evaluation
+                continue
             return Solution(q, _first_greedy(q), it)
         act = torch.where(switch, best, act)
     raise RuntimeError(f"policy iteration did not converge in {max_iter} iterations")

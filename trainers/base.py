@@ -266,7 +266,7 @@ class Trainer:
             total.backward()
             value = total.item()
             # the objective at the current iterate is known before the step: keep the best
-            if value < best_loss - 1e-12 * max(1.0, abs(best_loss)):
+            if _improves(value, best_loss):
                 best_loss, best_state, since_best = value, copy.deepcopy(score.state_dict()), 0
             else:
                 since_best += 1
@@ -299,10 +299,15 @@ class Trainer:
             # the iterate after the last step has not been scored yet
             with torch.no_grad():
                 value = self.objective(score, batch, mdp)[0].item()
-            if value < best_loss - 1e-12 * max(1.0, abs(best_loss)):
+            if _improves(value, best_loss):
                 best_loss, best_state = value, copy.deepcopy(score.state_dict())
         bar.close()
         score.load_state_dict(best_state)
+
+
+def _improves(value: float, best: float) -> bool:
+    """Strictly better than ``best`` beyond round-off (ties keep the earlier iterate)."""
+    return not math.isfinite(best) or value < best - 1e-12 * max(1.0, abs(best))
 
 
 def as_numpy(x: Tensor | np.ndarray | Any) -> np.ndarray:

@@ -1,0 +1,383 @@
+"""``python -m lfd_torch.train``: train one learner and write a run directory.
+
+The application layer: the only place (with :mod:`lfd_torch.experiments`) that wires ``envs`` to
+``trainers``. With no flags it trains RCAL (tabular basis, known dynamics: the paper's setting 1) on
+a d=2 Garnet from 5 expert trajectories and 200 random ones, and prints ``T``.
+
+A run directory holds ``config.json`` (the resolved config), ``metrics.json``, ``policy.npy``
+``[S, A]``, ``mdp.npz`` (when the env has a model), ``score.pt`` (a state dict; load it with
+``torch.load(..., weights_only=True)``), ``reward.npy`` (IRL algorithms) and the TensorBoard
+events. It is written in a temporary directory and renamed into place when complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lfd_torch.data import DataError, Transitions, sample_mdp, uniform_policy
+from lfd_torch.evaluation import expert_value, normalized_error
+from lfd_torch.features import (
+    CoordinateFeatures,
+    ObservationFeatures,
+    RBFFeatures,
+    StateFeatures,
+    TabularFeatures,
+)
+from lfd_torch.logging import RunLogger
+from lfd_torch.mdp import TabularMDP
+from lfd_torch.scores import LinearScore, MLPScore, ScoreFunction
+
+GARNET_ENV = "lfd/Garnet-v0"
+
+
+def _f(default: Any, help: str, **extra: Any) -> Any:
+    """A config field with its CLI help (and optional ``choices``)."""
+    return field(default=default, metadata={"help": help, **extra})
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on; every field is a flag (``n_dims`` -> ``--n-dims``)."""
+
+    algo: str = _f("rcal", "learner", choices=("classif", "tree", "rcal"))
+    env: str = _f(GARNET_ENV, "Gymnasium env id (another id needs --demos)")
+    n_dims: int = _f(2, "Garnet grid dimension d (N_S = 10^d)")
+    garnet_seed: int = _f(0, "seed naming the Garnet MDP")
+    gamma: float = _f(0.9, "discount (SPEC decision: 0.9)")
+    features: str = _f(
+        "tabular", "state basis (coords: raw coordinates)", choices=("tabular", "rbf", "coords")
+    )
+    score: str = _f("linear", "score function", choices=("linear", "mlp"))
+    hidden: str = _f("64,64", "MLP hidden widths, comma separated")
+    known_dynamics: bool = _f(True, "the learner sees the model (else only samples D_NE)")
+    expert_trajectories: int = _f(5, "L_E: expert trajectories")
+    expert_horizon: int = _f(50, "H_E: transitions per expert trajectory")
+    nonexpert_trajectories: int = _f(200, "L_NE: random-policy trajectories")
+    nonexpert_horizon: int = _f(5, "H_NE: transitions per random trajectory")
+    lam: float = _f(0.1, "RCAL's lambda on mean |J*Q|")
+    steps: int = _f(300, "optimisation steps")
+    optimizer: str = _f("subgradient", "optimiser", choices=("subgradient", "adam"))
+    lr: float | None = _f(None, "step scale (subgradient: 3) or learning rate (adam: 1e-2)")
+    patience: int | None = _f(None, "early stopping after this many steps without progress")
+    seed: int = _f(0, "seed of the data sets and of training")
+    device: str = _f("cpu", "torch device (cpu, cuda, cuda:1, ...)")
+    out: str | None = _f(None, "run directory (default runs/{env}__{algo}__{seed}__{time})")
+    logdir: str | None = _f(None, "TensorBoard directory (default: the run directory)")
+    demos: str | None = _f(None, "expert demonstrations, a Transitions .npz file")
+    eval_episodes: int = _f(20, "rollouts to score a policy when the env has no model")
+    no_progress: bool = _f(False, "hide the progress bar")
+
+
+class UsageError(Exception):
+    """A bad flag or file: reported in one line, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m lfd_torch.train",
+        description="Train an imitation learner on a Garnet (or your own demonstrations).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        kwargs: dict[str, Any] = {"help": f.metadata["help"], "default": f.default}
+        if f.type in ("bool",) and f.name != "no_progress":
+            kwargs["action"] = argparse.BooleanOptionalAction
+        elif f.name == "no_progress":
+            kwargs["action"] = "store_true"
+        else:
+            kwargs["type"] = {"int": int, "float": float, "str": str}.get(
+                str(f.type).split(" | ")[0], str
+            )
+            if "choices" in f.metadata:
+                kwargs["choices"] = f.metadata["choices"]
+        parser.add_argument(flag, dest=f.name, **kwargs)
+    return parser
+
+
+def parse_config(argv: Sequence[str] | None = None) -> TrainConfig:
+    return TrainConfig(**vars(build_parser().parse_args(argv)))
+
+
+# ------------------------------------------------------------------------------------ problem
+@dataclass
+class Problem:
+    """What a run learns from and is judged on."""
+
+    expert: Transitions
+    transitions: Transitions
+    n_actions: int
+    gamma: float
+    n_states: int | None
+    mdp: TabularMDP | None  # the true model, when the env has one (evaluation only)
+    coords: np.ndarray | None
+    env: Any = None
+    obs_dim: int | None = None
+    save_mdp: Callable[[Path], Any] | None = None
+
+
+def _garnet_problem(cfg: TrainConfig) -> Problem:
+    from envs import make_garnet
+
+    garnet = make_garnet(cfg.n_dims, gamma=cfg.gamma, seed=cfg.garnet_seed)
+    rng = np.random.default_rng(cfg.seed)
+    if cfg.demos is not None:
+        expert = _load_demos(cfg.demos, garnet.n_states, garnet.n_actions)
+    else:
+        expert = sample_mdp(
+            garnet.mdp,
+            garnet.expert_policy,
+            n_trajectories=cfg.expert_trajectories,
+            horizon=cfg.expert_horizon,
+            rng=rng,
+        )
+    nonexpert = sample_mdp(
+        garnet.mdp,
+        uniform_policy(garnet.n_states, garnet.n_actions),
+        n_trajectories=cfg.nonexpert_trajectories,
+        horizon=cfg.nonexpert_horizon,
+        rng=rng,
+    )
+    return Problem(
+        expert=expert,
+        transitions=expert + nonexpert if len(nonexpert) else expert,
+        n_actions=garnet.n_actions,
+        gamma=cfg.gamma,
+        n_states=garnet.n_states,
+        mdp=garnet.mdp,
+        coords=garnet.coords,
+        save_mdp=garnet.save,
+    )
+
+
+def _load_demos(path: str, n_states: int | None, n_actions: int) -> Transitions:
+    if not os.path.isfile(path):
+        raise UsageError(f"--demos {path}: no such file")
+    try:
+        return Transitions.load(path).validate(n_states=n_states, n_actions=n_actions)
+    except DataError as err:
+        raise UsageError(f"--demos {path}: {err}") from err
+
+
+def _env_problem(cfg: TrainConfig) -> Problem:
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (registers lfd/ ids)
+
+    if cfg.demos is None:
+        raise UsageError(f"--env {cfg.env} needs --demos FILE.npz (expert Transitions)")
+    try:
+        env = gym.make(cfg.env)
+    except Exception as err:  # gymnasium raises several types for unknown or broken ids
+        raise UsageError(f"--env {cfg.env}: cannot make it ({err})") from err
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        raise UsageError(f"--env {cfg.env}: needs a Discrete action space, has {env.action_space}")
+    obs = env.observation_space
+    n_states = int(obs.n) if isinstance(obs, gym.spaces.Discrete) else None
+    n_actions = int(env.action_space.n)
+    expert = _load_demos(cfg.demos, n_states, n_actions)
+    if n_states is None and expert.is_tabular:
+        raise UsageError(f"--demos: integer states, but {cfg.env} observes {obs}")
+    model = getattr(env.unwrapped, "mdp", None)
+    return Problem(
+        expert=expert,
+        transitions=expert,
+        n_actions=n_actions,
+        gamma=cfg.gamma,
+        n_states=n_states,
+        mdp=model if isinstance(model, TabularMDP) else None,
+        coords=getattr(env.unwrapped, "coords", None),
+        env=env,
+        obs_dim=None if n_states is not None else int(np.prod(obs.shape)),
+    )
+
+
+def make_problem(cfg: TrainConfig) -> Problem:
+    return _garnet_problem(cfg) if cfg.env == GARNET_ENV else _env_problem(cfg)
+
+
+# ------------------------------------------------------------------------------------ learner
+def make_features(cfg: TrainConfig, problem: Problem) -> StateFeatures:
+    """The run's basis: one-hot, RBF or raw coordinates over states; raw observations otherwise."""
+    if problem.obs_dim is not None:
+        return ObservationFeatures(problem.obs_dim)
+    if cfg.features == "tabular":
+        assert problem.n_states is not None
+        return TabularFeatures(problem.n_states)
+    if problem.coords is None:
+        raise UsageError(f"--features {cfg.features} needs state coordinates (the env has none)")
+    return (
+        RBFFeatures(problem.coords) if cfg.features == "rbf" else CoordinateFeatures(problem.coords)
+    )
+
+
+def make_score(cfg: TrainConfig, features: StateFeatures, n_actions: int) -> ScoreFunction:
+    if cfg.score == "mlp":
+        try:
+            hidden = tuple(int(h) for h in cfg.hidden.split(",") if h.strip())
+        except ValueError as err:
+            raise UsageError(f"--hidden {cfg.hidden!r}: expected widths like 64,64") from err
+        generator = torch.Generator().manual_seed(cfg.seed)
+        return MLPScore(features, n_actions, hidden=hidden, generator=generator)
+    return LinearScore(features, n_actions)
+
+
+def make_trainer(cfg: TrainConfig, problem: Problem, logger: RunLogger) -> Any:
+    from trainers import ClassifTrainer, RCALTrainer, TreeTrainer
+
+    common: dict[str, Any] = {
+        "seed": cfg.seed,
+        "device": cfg.device,
+        "logger": logger,
+        "progress": False if cfg.no_progress else None,
+    }
+    if cfg.algo == "tree":
+        feats = (
+            ObservationFeatures(problem.obs_dim)
+            if problem.obs_dim is not None
+            else CoordinateFeatures(
+                problem.coords
+                if problem.coords is not None
+                else np.arange(problem.n_states)[:, None]
+            )
+        )
+        return TreeTrainer(features=feats, **common)
+    features = make_features(cfg, problem)
+    score = make_score(cfg, features, problem.n_actions)
+    optim: dict[str, Any] = {
+        "steps": cfg.steps,
+        "optimizer": cfg.optimizer,
+        "lr": cfg.lr,
+        "patience": cfg.patience,
+    }
+    if cfg.algo == "classif":
+        return ClassifTrainer(score=score, **optim, **common)
+    return RCALTrainer(score=score, lam=cfg.lam, **optim, **common)
+
+
+# ------------------------------------------------------------------------------------ evaluation
+def make_evaluator(
+    cfg: TrainConfig, problem: Problem
+) -> Callable[[torch.Tensor], dict[str, float]]:
+    if problem.mdp is not None:
+        v_e = expert_value(problem.mdp)
+        return lambda pi: {"T": float(normalized_error(problem.mdp, pi, v_expert=v_e))}
+    return lambda pi: {}
+
+
+def rollout_returns(env: Any, act: Callable[[Any], int], episodes: int, seed: int) -> np.ndarray:
+    """Discounted-free episode returns of ``act`` in ``env``, seeds ``seed..seed+episodes-1``."""
+    out = []
+    for k in range(episodes):
+        obs, _ = env.reset(seed=seed + k)
+        total, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(act(obs))
+            total += float(reward)
+            done = terminated or truncated
+        out.append(total)
+    return np.asarray(out)
+
+
+# ------------------------------------------------------------------------------------ run dir
+def default_out(cfg: TrainConfig) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return os.path.join("runs", f"{cfg.env.replace('/', '-')}__{cfg.algo}__{cfg.seed}__{stamp}")
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def run(cfg: TrainConfig) -> dict[str, Any]:
+    """Train, evaluate and write the run directory; returns the metrics."""
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        raise UsageError(f"--device {cfg.device}: CUDA is not available on this machine")
+    out = Path(cfg.out or default_out(cfg))
+    if out.exists():
+        raise UsageError(f"--out {out}: already exists; choose another directory")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        problem = make_problem(cfg)
+        logger = RunLogger(cfg.logdir or tmp)
+        trainer = make_trainer(cfg, problem, logger)
+        from trainers import Batch
+
+        batch = Batch(
+            problem.expert, problem.transitions, problem.n_actions, problem.gamma, problem.n_states
+        )
+        model = problem.mdp if (cfg.known_dynamics and problem.mdp is not None) else None
+        result = trainer.fit(batch, mdp=model, evaluate=make_evaluator(cfg, problem))
+        metrics = dict(result.metrics)
+        if problem.mdp is None and problem.env is not None and result.score is not None:
+            score = result.score
+
+            def act(obs: Any) -> int:
+                x = torch.as_tensor(np.asarray(obs)).reshape(1, -1)
+                x = x.reshape(1) if problem.n_states is not None else x.double()
+                with torch.no_grad():
+                    return int(score(x).argmax(-1))
+
+            returns = rollout_returns(problem.env, act, cfg.eval_episodes, cfg.seed)
+            metrics.update(return_mean=float(returns.mean()), return_std=float(returns.std()))
+        _write_json(tmp / "config.json", dataclasses.asdict(cfg))
+        _write_json(tmp / "metrics.json", metrics)
+        if result.policy is not None:
+            np.save(tmp / "policy.npy", result.policy.cpu().numpy())
+        if result.reward is not None:
+            np.save(tmp / "reward.npy", result.reward.detach().cpu().numpy())
+        if problem.save_mdp is not None:
+            problem.save_mdp(tmp / "mdp.npz")
+        if result.score is not None:
+            torch.save(result.score.state_dict(), tmp / "score.pt")
+        if "T" in metrics:
+            logger.hparams(dataclasses.asdict(cfg), {"hparam/T": metrics["T"]})
+        logger.close()
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    metrics["out"] = str(out)
+    return metrics
+
+
+def summary_line(cfg: TrainConfig, metrics: dict[str, Any]) -> str:
+    parts = [f"{cfg.algo} on {cfg.env} (d={cfg.n_dims}, seed={cfg.seed})"]
+    if "T" in metrics:
+        parts.append(f"T={metrics['T']:.4f}")
+    if "return_mean" in metrics:
+        parts.append(f"return={metrics['return_mean']:.3f}±{metrics['return_std']:.3f}")
+    if "train_accuracy" in metrics:
+        parts.append(f"train_accuracy={metrics['train_accuracy']:.3f}")
+    parts.append(f"{metrics['seconds']:.1f}s -> {metrics['out']}")
+    return " | ".join(parts)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    cfg = parse_config(argv)
+    try:
+        metrics = run(cfg)
+    except (UsageError, DataError, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(summary_line(cfg, metrics))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

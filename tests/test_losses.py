@@ -1,0 +1,114 @@
+"""Losses and constraints against hand examples and independent numpy recomputations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from lfd_torch import losses as L
+from lfd_torch.data import Transitions
+from lfd_torch.features import TabularFeatures
+from lfd_torch.mdp import j_star
+from lfd_torch.scores import LinearScore
+from tests.conftest import random_mdp
+from trainers import Batch, L1Sparsity, L2Reward, StateOnlyReward, implied_reward
+
+
+def test_large_margin_and_its_subgradient_by_hand() -> None:
+    # sample 0: Q + l = [1, 1, 3] -> 3 - Q(a_0 = 0) = 2; sample 1: [1.5, 0.5, 1] -> 1.5 - 0.5 = 1
+    scores = torch.tensor([[1.0, 0.0, 2.0], [0.5, 0.5, 0.0]], requires_grad=True)
+    loss = L.large_margin(scores, torch.tensor([0, 1]))
+    assert loss.item() == pytest.approx(1.5)
+    loss.backward()
+    # d/dQ: +1/N at the maximiser of Q + l, -1/N at the expert action
+    expected = torch.tensor([[-0.5, 0.0, 0.5], [0.5, -0.5, 0.0]])
+    torch.testing.assert_close(scores.grad, expected)
+
+
+def test_large_margin_is_zero_with_a_unit_gap() -> None:
+    scores = torch.tensor([[2.0, 1.0, 0.0]])
+    assert L.large_margin(scores, torch.tensor([0])).item() == 0.0
+    assert L.large_margin(scores, torch.tensor([0]), margin=2.0).item() == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="at least one expert sample"):
+        L.large_margin(torch.zeros(0, 3), torch.zeros(0, dtype=torch.long))
+
+
+def _batch(rng: np.random.Generator, n_states: int, n_actions: int, n: int) -> Batch:
+    s = rng.integers(0, n_states, n)
+    d = Transitions.from_numpy(
+        states=s,
+        actions=rng.integers(0, n_actions, n),
+        next_states=rng.integers(0, n_states, n),
+        trajectory_ids=np.arange(n),
+        steps=np.zeros(n, dtype=np.int64),
+    )
+    return Batch(d, d, n_actions, 0.9, n_states)
+
+
+def test_sampled_penalty_equals_a_numpy_recomputation(rng: np.random.Generator) -> None:
+    batch = _batch(rng, 7, 3, 40)
+    score = LinearScore(TabularFeatures(7), 3)
+    theta = rng.normal(size=(7, 3))
+    with torch.no_grad():
+        score.theta.copy_(torch.as_tensor(theta))
+    d = batch.transitions.as_numpy()
+    r = theta[d["states"], d["actions"]] - 0.9 * theta[d["next_states"]].max(1)
+    got = L1Sparsity().penalty(score, batch, None)
+    assert got.item() == pytest.approx(np.abs(r).mean(), rel=1e-12)
+    assert L2Reward().penalty(score, batch, None).item() == pytest.approx((r**2).mean(), rel=1e-12)
+
+
+def test_exact_penalty_equals_mean_abs_j_star_and_a_dense_numpy_one(
+    rng: np.random.Generator,
+) -> None:
+    mdp = random_mdp(rng, 7, 3, 2)
+    batch = _batch(rng, 7, 3, 5)
+    score = LinearScore(TabularFeatures(7), 3)
+    q = rng.normal(size=(7, 3))
+    with torch.no_grad():
+        score.theta.copy_(torch.as_tensor(q))
+    got = L1Sparsity().penalty(score, batch, mdp).item()
+    assert got == pytest.approx(j_star(mdp, torch.as_tensor(q)).abs().mean().item(), rel=1e-12)
+    p = mdp.dense_transitions().numpy()
+    dense = q - 0.9 * p @ q.max(1)
+    assert got == pytest.approx(np.abs(dense).mean(), rel=1e-12)
+    assert L.exact_bellman_l1(mdp, torch.as_tensor(q)).item() == pytest.approx(got, rel=1e-12)
+
+
+def test_penalties_are_differentiable(rng: np.random.Generator) -> None:
+    mdp = random_mdp(rng, 6, 2, 2)
+    batch = _batch(rng, 6, 2, 20)
+    score = LinearScore(TabularFeatures(6), 2)
+    with torch.no_grad():
+        score.theta.normal_()
+    for model in (mdp, None):
+        for c in (L1Sparsity(), L2Reward(), StateOnlyReward()):
+            score.zero_grad()
+            c.penalty(score, batch, model).backward()
+            assert score.theta.grad is not None and score.theta.grad.abs().sum() > 0
+
+
+def test_state_only_penalty_by_hand() -> None:
+    # two transitions from state 0 with sampled rewards 1 and 3 (mean 2), one from state 1
+    d = Transitions.from_numpy(
+        states=np.array([0, 0, 1]),
+        actions=np.array([0, 1, 0]),
+        next_states=np.array([2, 2, 2]),
+        trajectory_ids=np.arange(3),
+        steps=np.zeros(3, dtype=np.int64),
+    )
+    batch = Batch(d, d, 2, 0.5, 3)
+    score = LinearScore(TabularFeatures(3), 2)
+    with torch.no_grad():  # Q(2, .) = 0, so r_j = Q(s_j, a_j)
+        score.theta.copy_(torch.tensor([[1.0, 3.0], [5.0, 0.0], [0.0, 0.0]], dtype=torch.float64))
+    torch.testing.assert_close(
+        implied_reward(score, batch, None), torch.tensor([1.0, 3.0, 5.0], dtype=torch.float64)
+    )
+    # |1 - 2| + |3 - 2| + |5 - 5| over 3
+    assert StateOnlyReward().penalty(score, batch, None).item() == pytest.approx(2 / 3)
+
+
+def test_expected_accuracy_counts_ties_fractionally() -> None:
+    scores = torch.tensor([[1.0, 1.0], [2.0, 0.0], [0.0, 3.0]])
+    assert L.expected_accuracy(scores, torch.tensor([0, 0, 0])) == pytest.approx((0.5 + 1 + 0) / 3)
