@@ -23,6 +23,13 @@ __all__ = [
 ]
 
 
+def _tensor(x: np.ndarray | Tensor, dtype: torch.dtype | None = None) -> Tensor:
+    """A private copy as a tensor (numpy arrays may be read-only; tensors are not aliased)."""
+    if isinstance(x, Tensor):
+        return x.detach().clone().to(dtype or x.dtype)
+    return torch.as_tensor(np.array(x), dtype=dtype)
+
+
 class StateFeatures(nn.Module):
     """Base class: ``forward(states) -> [N, dim]``; ``dim`` is the number of features."""
 
@@ -56,7 +63,7 @@ class TabularFeatures(StateFeatures):
 
 def checkerboard_centres(coords: np.ndarray | Tensor) -> Tensor:
     """SPEC decision: the RBF centres are the grid states whose coordinate sum is even."""
-    c = torch.as_tensor(np.array(coords))
+    c = _tensor(coords)
     return c[(c.sum(-1) % 2) == 0]
 
 
@@ -80,12 +87,12 @@ class RBFFeatures(StateFeatures):
         super().__init__()
         if sigma <= 0:
             raise ValueError(f"sigma must be > 0, got {sigma}")
-        coords_t = torch.as_tensor(np.array(coords), dtype=dtype)
+        coords_t = _tensor(coords, dtype)
         if coords_t.dim() != 2:
             raise ValueError(f"coords must be [S, d], got shape {tuple(coords_t.shape)}")
         centres_t = checkerboard_centres(coords) if centres is None else centres
         self.register_buffer("coords", coords_t)
-        self.register_buffer("centres", torch.as_tensor(np.array(centres_t), dtype=dtype))
+        self.register_buffer("centres", _tensor(centres_t, dtype))
         self.sigma = float(sigma)
         self.n_states = coords_t.shape[0]
         self.dim = self.centres.shape[0]
@@ -106,7 +113,7 @@ class CoordinateFeatures(StateFeatures):
 
     def __init__(self, coords: np.ndarray | Tensor, *, dtype: torch.dtype = torch.float64) -> None:
         super().__init__()
-        self.register_buffer("coords", torch.as_tensor(np.array(coords), dtype=dtype))
+        self.register_buffer("coords", _tensor(coords, dtype))
         self.n_states = self.coords.shape[0]
         self.dim = self.coords.shape[1]
 

@@ -45,6 +45,8 @@ EvalMethod = Literal["auto", "dense", "gmres", "richardson"]
 
 # Below this many states a dense LU solve of (I - gamma P_pi) V = R_pi is cheapest and exact.
 _DENSE_MAX_STATES = 256
+# Up to this discount the matrix-free fixed-point iteration is the fastest iterative evaluation.
+_RICHARDSON_MAX_GAMMA = 0.95
 
 
 def _as_tensor(x: object, dtype: torch.dtype, device: torch.device | str | None) -> Tensor:
@@ -408,7 +410,8 @@ def policy_evaluation(
     ``method``: ``dense`` (LU solve of the ``S x S`` system; small S only), ``gmres`` (batched
     Krylov solve over the sparse table, residual below ``tol``), ``richardson`` (the fixed point
     iteration ``V <- R_pi + gamma P_pi V``, stopped with the a-posteriori bound
-    ``gamma/(1-gamma) ||V_k - V_{k-1}|| <= tol``), or ``auto`` (dense up to 256 states, else GMRES).
+    ``gamma/(1-gamma) ||V_k - V_{k-1}|| <= tol``), or ``auto`` (dense up to 256 states; above,
+    Richardson for gamma <= 0.95, else GMRES).
     """
     r = mdp.reward_or(reward).to(torch.float64)
     policy = policy.to(torch.float64)
@@ -420,7 +423,12 @@ def policy_evaluation(
     gamma = mdp.gamma.reshape((*mdp.batch_shape, *([1] * extra)))
     gamma = gamma.expand(out_shape[:-1]).reshape(-1, 1)
     if method == "auto":
-        method = "dense" if s <= _DENSE_MAX_STATES else "gmres"
+        if s <= _DENSE_MAX_STATES:
+            method = "dense"
+        else:
+            # measured (scripts/bench_solvers.py, README): the plain contraction beats GMRES up to
+            # gamma ~ 0.95, where each sweep is cheaper than a Krylov step; above, GMRES wins.
+            method = "richardson" if mdp.gamma.max().item() <= _RICHARDSON_MAX_GAMMA else "gmres"
     index = index.expand(*out_shape, index.shape[-1]).reshape(-1, s, index.shape[-1])
     weight = weight.expand(index.shape[:-1] + weight.shape[-1:]).reshape(index.shape)
     b = r_pi.reshape(-1, s)
