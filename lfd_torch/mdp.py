@@ -32,6 +32,7 @@ __all__ = [
     "j_pi",
     "bellman_residual",
     "policy_evaluation",
+    "resolve_method",
     "q_pi",
     "value_iteration",
     "policy_iteration",
@@ -322,7 +323,7 @@ def _chain_matvec(index: Tensor, weight: Tensor) -> Callable[[Tensor], Tensor]:
     flat = index.reshape(n, -1)
 
     def matvec(v: Tensor) -> Tensor:
-        return (v.gather(1, flat).reshape(index.shape) * weight).sum(-1)
+        return torch.einsum("nsk,nsk->ns", v.gather(1, flat).reshape(index.shape), weight)
 
     return matvec
 
@@ -396,6 +397,18 @@ def _gmres(
     return x, r.abs().amax(-1)
 
 
+def resolve_method(mdp: TabularMDP, method: EvalMethod = "auto") -> EvalMethod:
+    """The evaluation method ``auto`` picks for ``mdp``: dense LU up to 256 states; above, the
+    Richardson contraction for gamma <= 0.95 and GMRES for larger discounts (measured by
+    ``scripts/bench_solvers.py``: a contraction sweep is cheaper than a Krylov step, and up to
+    gamma ~ 0.95 it needs few enough of them)."""
+    if method != "auto":
+        return method
+    if mdp.n_states <= _DENSE_MAX_STATES:
+        return "dense"
+    return "richardson" if mdp.gamma.max().item() <= _RICHARDSON_MAX_GAMMA else "gmres"
+
+
 def policy_evaluation(
     mdp: TabularMDP,
     policy: Tensor,
@@ -422,13 +435,7 @@ def policy_evaluation(
     extra = r_pi.dim() - 1 - len(mdp.batch_shape)
     gamma = mdp.gamma.reshape((*mdp.batch_shape, *([1] * extra)))
     gamma = gamma.expand(out_shape[:-1]).reshape(-1, 1)
-    if method == "auto":
-        if s <= _DENSE_MAX_STATES:
-            method = "dense"
-        else:
-            # measured (scripts/bench_solvers.py, README): the plain contraction beats GMRES up to
-            # gamma ~ 0.95, where each sweep is cheaper than a Krylov step; above, GMRES wins.
-            method = "richardson" if mdp.gamma.max().item() <= _RICHARDSON_MAX_GAMMA else "gmres"
+    method = resolve_method(mdp, method)
     index = index.expand(*out_shape, index.shape[-1]).reshape(-1, s, index.shape[-1])
     weight = weight.expand(index.shape[:-1] + weight.shape[-1:]).reshape(index.shape)
     b = r_pi.reshape(-1, s)

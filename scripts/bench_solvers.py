@@ -18,9 +18,10 @@ Run it as ``python scripts/bench_solvers.py`` (see ``--help``). One run prints t
    ``(toolbox time per Garnet) / (lfd_torch time per Garnet)``, for the batched and the
    unbatched lfd_torch timings.
 3. ``solve`` on one d = 4 Garnet (10,000 states) and one d = 5 Garnet (100,000 states): wall
-   time and residual. Above 256 states ``policy_evaluation`` uses batched GMRES over the sparse
-   ``[S, A, B]`` successor table, so no dense ``S x S`` object is built (at d = 5 it would take
-   80 GB); the table reports that solver path and the process's peak RSS as evidence.
+   time and residual. Above 256 states ``policy_evaluation`` iterates over the sparse
+   ``[S, A, B]`` successor table (Richardson for gamma <= 0.95, GMRES above), so no dense
+   ``S x S`` object is built (at d = 5 it would take 80 GB); the table reports that solver
+   path and the process's peak RSS as evidence.
 
 Targets: lfd_torch >= 10x faster than pymdptoolbox per Garnet (batched, d = 3), and the d = 5
 solve under 30 s on 2 cores (``--threads 2``, the default).
@@ -64,10 +65,10 @@ import torch
 
 from envs import Garnet, make_garnet
 from lfd_torch.mdp import (
-    _DENSE_MAX_STATES,
     TabularMDP,
     bellman_residual,
     policy_evaluation,
+    resolve_method,
     solve,
 )
 
@@ -112,10 +113,12 @@ def peak_rss_mib() -> float | None:
     return kib / 1024 if sys.platform != "darwin" else kib / 1024**2
 
 
-def solver_path(n_states: int) -> str:
-    if n_states <= _DENSE_MAX_STATES:
-        return f"dense LU (S <= {_DENSE_MAX_STATES})"
-    return f"GMRES on sparse [S,A,B] table (S > {_DENSE_MAX_STATES}); no S x S object"
+def solver_path(mdp: TabularMDP) -> str:
+    """The evaluation path ``solve`` takes (``auto``), as the library resolves it."""
+    method = resolve_method(mdp)
+    if method == "dense":
+        return "dense LU (S <= 256)"
+    return f"{method} over the sparse [S,A,B] table; no S x S object"
 
 
 def cpu_info() -> str:
@@ -250,7 +253,7 @@ def bench_large(d: int, repeats: int) -> dict[str, Any]:
         "solve_times_s": times,
         "iterations": sol.iterations,
         "max_residual": float(bellman_residual(g.mdp, sol.q)),
-        "solver_path": solver_path(g.n_states),
+        "solver_path": solver_path(g.mdp),
         "peak_rss_mib": peak_rss_mib(),
     }
 
