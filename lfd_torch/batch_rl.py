@@ -1,0 +1,204 @@
+"""Batch RL from samples: LSTD-mu feature expectations, Monte-Carlo sums, LSTDQ / LSPI (SPEC 7).
+
+Feature expectations ``mu^pi(s, a) = E[sum_t gamma^t xi(s_t, a_t) | s_0 = s, a_0 = a, pi]`` of
+reward features ``xi`` are what SCIRL and the trajectory-matching algorithms compare; with the
+model they are exact (:func:`exact_feature_expectations`), from data they come from LSTD-mu
+(Klein et al. 2012) or Monte-Carlo sums. LSPI (Lagoudakis & Parr 2003) is the sample-based MDP
+solver of the trajectory-matching family when the dynamics are unknown.
+
+Features: ``phi`` is a :class:`~lfd_torch.features.StateActionFeatures` (``psi ⊗ e_a``), the
+run's basis; ``xi`` is any callable ``(states, actions) -> [N, k]`` (state-only ``psi(s)`` by
+default in SCIRL).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from lfd_torch.data import Transitions
+from lfd_torch.features import StateActionFeatures
+from lfd_torch.mdp import TabularMDP
+
+__all__ = [
+    "RewardFeatures",
+    "LinearFeatureExpectations",
+    "lstd_mu",
+    "monte_carlo_mu",
+    "exact_feature_expectations",
+    "LSPIResult",
+    "lstdq",
+    "lspi",
+]
+
+# (states, actions) -> [N, k]
+RewardFeatures = Callable[[Tensor, Tensor], Tensor]
+
+
+@dataclass
+class LinearFeatureExpectations:
+    """``mu(s, a) = Omega^T phi(s, a)``, the LSTD-mu estimate; callable on a batch."""
+
+    omega: Tensor  # [p, k]
+    phi: StateActionFeatures
+
+    def __call__(self, states: Tensor, actions: Tensor | None = None) -> Tensor:
+        """``[N, k]`` for given actions, ``[N, A, k]`` for every action."""
+        return self.phi(states, actions).to(self.omega.dtype) @ self.omega
+
+
+def _ridge_solve(a: Tensor, b: Tensor, ridge: float) -> Tensor:
+    eye = torch.eye(a.shape[0], dtype=a.dtype, device=a.device)
+    return torch.linalg.solve(a + ridge * eye, b)
+
+
+def lstd_mu(
+    data: Transitions,
+    phi: StateActionFeatures,
+    xi: RewardFeatures,
+    gamma: float,
+    *,
+    policy: Callable[[Tensor], Tensor] | None = None,
+    ridge: float = 0.1,
+) -> LinearFeatureExpectations:
+    """LSTD-mu: ``A = sum phi(s,a) (phi(s,a) - gamma phi(s',a'))^T``, ``B = sum phi(s,a) xi^T``,
+    ``Omega = (A + ridge I)^{-1} B`` (SPEC section 7).
+
+    On-policy (``policy=None``): ``a'`` is the action taken next in the same trajectory, and the
+    last transition of each trajectory, which has none, is dropped. Off-policy: ``policy(states)
+    -> [N, A]`` probabilities give ``phi(s', pi) = sum_a' pi(a'|s') phi(s', a')`` on every
+    transition.
+    """
+    if policy is None:
+        nxt = data.next_actions()
+        keep = nxt.valid
+        if not bool(keep.any()):
+            raise ValueError(
+                "on-policy LSTD-mu needs trajectories of at least two transitions "
+                "(each pair (s, a), (s', a') comes from one trajectory)"
+            )
+        s, a, s2 = data.states[keep], data.actions[keep], data.next_states[keep]
+        phi_next = phi(s2, nxt.actions[keep])
+    else:
+        s, a, s2 = data.states, data.actions, data.next_states
+        probs = policy(s2).to(torch.float64)  # [N, A]
+        phi_next = (probs.unsqueeze(-1) * phi(s2).to(torch.float64)).sum(-2)
+    f = phi(s, a).to(torch.float64)
+    a_mat = f.T @ (f - gamma * phi_next.to(torch.float64))
+    b_mat = f.T @ xi(s, a).to(torch.float64)
+    return LinearFeatureExpectations(_ridge_solve(a_mat, b_mat, ridge), phi)
+
+
+def monte_carlo_mu(data: Transitions, xi: RewardFeatures, gamma: float) -> Tensor:
+    """Discounted sums ``sum_{k >= t} gamma^(k-t) xi(s_k, a_k)`` along each trajectory, one row
+    per transition ``[N, k]`` (truncated at the end of the data, as the authors' MC estimate)."""
+    feats = xi(data.states, data.actions).to(torch.float64)
+    order = torch.argsort(data.trajectory_ids * (int(data.steps.max()) + 1) + data.steps)
+    tid, step, f = data.trajectory_ids[order], data.steps[order], feats[order]
+    out = torch.zeros_like(f)
+    acc = torch.zeros(f.shape[1], dtype=f.dtype, device=f.device)
+    # walk backwards: reset the running sum where a new trajectory (or a step gap) begins
+    for i in range(len(f) - 1, -1, -1):
+        last = i == len(f) - 1 or tid[i + 1] != tid[i] or step[i + 1] != step[i] + 1
+        acc = f[i] if last else f[i] + gamma * acc
+        out[i] = acc
+    result = torch.empty_like(out)
+    result[order] = out
+    return result
+
+
+def exact_feature_expectations(mdp: TabularMDP, policy: Tensor, xi_table: Tensor) -> Tensor:
+    """Exact ``mu^pi(s, a) = xi(s, a) + gamma sum_s' P(s'|s, a) sum_a' pi(a'|s') mu^pi(s', a')``
+    for an unbatched model: ``xi_table`` is ``[S, A, k]``, the result ``[S, A, k]``.
+
+    One LU factorisation of ``I - gamma P_pi`` serves all k features (dense up to 4096 states);
+    larger models use the sparse fixed-point iteration on every feature at once.
+    """
+    if mdp.batch_shape:
+        raise ValueError("exact_feature_expectations takes one MDP; loop over the batch")
+    s = mdp.n_states
+    xi_table = xi_table.to(torch.float64)
+    pi = policy.to(torch.float64)
+    xi_pi = torch.einsum("sa,sak->sk", pi, xi_table)  # [S, k]
+    g = float(mdp.gamma)
+    if s <= 4096:
+        p_pi = torch.einsum("sa,sat->st", pi, mdp.dense_transitions())
+        eye = torch.eye(s, dtype=torch.float64, device=p_pi.device)
+        v = torch.linalg.solve(eye - g * p_pi, xi_pi)  # [S, k]
+    else:
+        v = xi_pi.clone()
+        bound = 1e-11 * (1 - g) / max(g, 1e-300)
+        for _ in range(100_000):
+            v_new = xi_pi + g * torch.einsum("sa,ksa->sk", pi, mdp.expect(v.T))
+            step = (v_new - v).abs().max().item()
+            v = v_new
+            if step <= bound:
+                break
+    # mu(s, a) = xi(s, a) + gamma E_{s'}[V(s')] for every feature: expect() works on [k, S]
+    return xi_table + g * mdp.expect(v.T).permute(1, 2, 0)
+
+
+@dataclass
+class LSPIResult:
+    """``w`` ``[p]``: ``Q(s, a) = w^T phi(s, a)``; ``iterations``; ``converged``."""
+
+    w: Tensor
+    phi: StateActionFeatures
+    iterations: int
+    converged: bool
+
+    def q(self, states: Tensor) -> Tensor:
+        """``[N, A]`` Q-values."""
+        return self.phi(states).to(self.w.dtype) @ self.w
+
+    def greedy_probs(self, states: Tensor) -> Tensor:
+        """The policy uniform over the greedy set of Q at ``states``, ``[N, A]``."""
+        from lfd_torch.setpolicy import greedy_policy
+
+        return greedy_policy(self.q(states).unsqueeze(0)).squeeze(0)
+
+
+def lstdq(
+    data: Transitions,
+    phi: StateActionFeatures,
+    rewards: Tensor,
+    gamma: float,
+    next_probs: Tensor,
+    *,
+    ridge: float = 1e-2,
+) -> Tensor:
+    """LSTDQ: ``w = (A + ridge I)^{-1} b`` with ``A = sum phi(s,a)(phi(s,a) - gamma phi(s',
+    pi))^T`` and ``b = sum phi(s,a) r`` (SPEC section 7); ``next_probs`` is pi at ``s'``."""
+    f = phi(data.states, data.actions).to(torch.float64)
+    phi_next = (next_probs.unsqueeze(-1).to(torch.float64) * phi(data.next_states)).sum(-2)
+    a_mat = f.T @ (f - gamma * phi_next)
+    return _ridge_solve(a_mat, f.T @ rewards.to(torch.float64), ridge)
+
+
+def lspi(
+    data: Transitions,
+    phi: StateActionFeatures,
+    rewards: Tensor,
+    gamma: float,
+    *,
+    ridge: float = 1e-2,
+    tol: float = 1e-2,
+    max_iter: int = 30,
+) -> LSPIResult:
+    """LSPI: LSTDQ evaluation + greedy improvement from ``w = 0`` until ``||w' - w|| < tol`` or
+    ``max_iter`` iterations (SPEC section 7). ``rewards`` are the candidate reward at the
+    samples, ``[N]``. The greedy policy is uniform over ties (at ``w = 0``: uniform)."""
+    if len(data) == 0:
+        raise ValueError("LSPI needs transitions (D_R is empty)")
+    w = torch.zeros(phi.dim, dtype=torch.float64, device=data.states.device)
+    result = LSPIResult(w, phi, 0, False)
+    for it in range(1, max_iter + 1):
+        w_new = lstdq(data, phi, rewards, gamma, result.greedy_probs(data.next_states), ridge=ridge)
+        done = float((w_new - result.w).norm()) < tol
+        result = LSPIResult(w_new, phi, it, done)
+        if done:
+            break
+    return result
