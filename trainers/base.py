@@ -82,6 +82,9 @@ class FitResult:
     reward: Tensor | None = None
     metrics: dict[str, float] = field(default_factory=dict)
     history: list[dict[str, float]] = field(default_factory=list)
+    # metrics of ``policy`` are named ``T{policy_suffix}``: "" for IL, "_policy" for the greedy
+    # policy of an IRL score function, "_mixture" for Proj / MWAL mixtures (T is the reward's)
+    policy_suffix: str = ""
 
 
 class NormalizedSubgradient(torch.optim.Optimizer):
@@ -170,8 +173,9 @@ class Trainer:
         self.log_offset = 0
 
     # ------------------------------------------------------------------ hooks
-    def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module:
-        """Hook 1: the score function to optimise. Default: the ``score`` given at init."""
+    def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module | None:
+        """Hook 1: the score function to optimise (None: nothing to optimise, e.g. an IRL
+        algorithm that works in :meth:`finish`). Default: the ``score`` given at init."""
         if self.score is None:
             raise ValueError(f"{type(self).__name__} needs a score function: pass score=...")
         return self.score
@@ -180,8 +184,9 @@ class Trainer:
         """Hook 2: the data term of the objective (logged as ``loss/margin``)."""
         raise NotImplementedError(f"{type(self).__name__} must implement data_loss")
 
-    def finish(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> FitResult:
+    def finish(self, score: nn.Module | None, batch: Batch, mdp: TabularMDP | None) -> FitResult:
         """Hook 3: the result. Default: the score function and its greedy policy."""
+        assert score is not None, "the default finish needs a score function"
         policy = greedy_policy_of_score(score, batch.n_states) if batch.n_states else None
         return FitResult(score=score, policy=policy)
 
@@ -221,19 +226,21 @@ class Trainer:
         self.log_offset = 0  # build_score may move it (a warm start logs its own steps first)
         batch = batch.to(self.device)
         mdp = None if mdp is None else mdp.to(self.device)
-        score = self.build_score(batch, mdp).to(self.device)
-        params = [p for p in score.parameters() if p.requires_grad]
+        score = self.build_score(batch, mdp)
         history: list[dict[str, float]] = []
-        if params and self.steps > 0:
-            self._optimise(score, params, batch, mdp, evaluate, history, self.log_offset)
+        if score is not None:
+            score = score.to(self.device)
+            params = [p for p in score.parameters() if p.requires_grad]
+            if params and self.steps > 0:
+                self._optimise(score, params, batch, mdp, evaluate, history, self.log_offset)
         result = self.finish(score, batch, mdp)
         result.history = history + result.history
-        if batch.n_states:
-            scores = score(batch.expert.states) if result.score is not None else None
-            if scores is not None:
-                result.metrics["train_accuracy"] = expected_accuracy(scores, batch.expert.actions)
+        if batch.n_states and result.score is not None:
+            with torch.no_grad():
+                scores = result.score(batch.expert.states)
+            result.metrics["train_accuracy"] = expected_accuracy(scores, batch.expert.actions)
         if evaluate is not None and result.policy is not None:
-            final = evaluate(result.policy)
+            final = {f"{k}{result.policy_suffix}": v for k, v in evaluate(result.policy).items()}
             result.metrics.update(final)
             self.logger.scalars(
                 {f"eval/{k}": v for k, v in final.items()}, self.log_offset + self.steps
