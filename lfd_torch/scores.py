@@ -16,7 +16,7 @@ from torch import Tensor, nn
 from lfd_torch.features import StateFeatures
 from lfd_torch.setpolicy import greedy_policy
 
-__all__ = ["ScoreFunction", "LinearScore", "MLPScore", "greedy_policy_of_score"]
+__all__ = ["ScoreFunction", "LinearScore", "MLPScore", "BoostedScore", "greedy_policy_of_score"]
 
 _ACTIVATIONS: dict[str, type[nn.Module]] = {
     "relu": nn.ReLU,
@@ -115,3 +115,50 @@ def greedy_policy_of_score(score: nn.Module, n_states: int) -> Tensor:
             else score(torch.arange(n_states))
         )
     return greedy_policy(table.to(torch.float64))
+
+
+class BoostedScore(ScoreFunction):
+    """The nonparametric score function of RCAL's boosted form: an additive ensemble of
+    regression trees on (state input, one-hot action), ``Q(s, a) = sum_k eta_k h_k(x(s), a)``.
+
+    Trees are scikit-learn regressors fitted by :class:`trainers.rcal.BoostedRCALTrainer`
+    (functional subgradient descent); ``n_used`` truncates the ensemble (the best iterate is a
+    prefix of it). It has no torch parameters: it is fitted, not optimised by autograd.
+    """
+
+    def __init__(self, features: StateFeatures, n_actions: int) -> None:
+        super().__init__()
+        self.features = features
+        self.n_actions = int(n_actions)
+        self.trees: list[object] = []
+        self.steps: list[float] = []
+        self.n_used = 0
+
+    def design(self, states: Tensor) -> Tensor:
+        """The trees' input for every action: ``[N * A, dim + A]`` (state input, one-hot a)."""
+        x = self.features(states).to(torch.float64)
+        n = x.shape[0]
+        eye = torch.eye(self.n_actions, dtype=torch.float64, device=x.device)
+        rows = torch.cat(
+            [x.unsqueeze(1).expand(n, self.n_actions, x.shape[1]), eye.expand(n, -1, -1)], -1
+        )
+        return rows.reshape(n * self.n_actions, -1)
+
+    def add(self, tree: object, step: float) -> None:
+        self.trees = self.trees[: self.n_used] + [tree]
+        self.steps = self.steps[: self.n_used] + [float(step)]
+        self.n_used = len(self.trees)
+
+    def forward(self, states: Tensor) -> Tensor:
+        n = states.shape[0]
+        out = torch.zeros(n * self.n_actions, dtype=torch.float64)
+        if self.n_used:
+            x = self.design(states.cpu()).numpy()
+            for tree, step in zip(
+                self.trees[: self.n_used], self.steps[: self.n_used], strict=True
+            ):
+                out += step * torch.as_tensor(tree.predict(x))  # type: ignore[attr-defined]
+        return out.reshape(n, self.n_actions).to(states.device)
+
+    def table(self, n_states: int) -> Tensor:
+        return self(torch.arange(n_states))

@@ -9,7 +9,9 @@ from trainers.constraints import (
     StateOnlyReward,
     implied_reward,
 )
-from trainers.rcal import RCALTrainer
+from trainers.csi import CSITrainer, MLPHead, RegressionHead, RidgeHead, TreeHead
+from trainers.rcal import BoostedRCALTrainer, RCALTrainer
+from trainers.scirl import SCIRLScore, SCIRLTrainer
 from trainers.tree import TreeScore, TreeTrainer
 
 __all__ = [
@@ -20,6 +22,14 @@ __all__ = [
     "seed_everything",
     "ClassifTrainer",
     "RCALTrainer",
+    "BoostedRCALTrainer",
+    "CSITrainer",
+    "RegressionHead",
+    "RidgeHead",
+    "TreeHead",
+    "MLPHead",
+    "SCIRLTrainer",
+    "SCIRLScore",
     "TreeTrainer",
     "TreeScore",
     "RewardConstraint",

@@ -9,16 +9,22 @@ not convex, so RCAL starts from the Classif solution (Section IV-C).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
-from torch import nn
+import numpy as np
+import torch
+from sklearn.tree import DecisionTreeRegressor
+from torch import Tensor, nn
 
+from lfd_torch.features import StateFeatures
 from lfd_torch.mdp import TabularMDP
+from lfd_torch.scores import BoostedScore, ScoreFunction
 from trainers.base import Batch
 from trainers.classif import ClassifTrainer
 from trainers.constraints import L1Sparsity, RewardConstraint
 
-__all__ = ["RCALTrainer"]
+__all__ = ["RCALTrainer", "BoostedRCALTrainer"]
 
 
 class RCALTrainer(ClassifTrainer):
@@ -71,3 +77,145 @@ class RCALTrainer(ClassifTrainer):
         assert score is not None
         self.log_offset = self.classif_steps  # RCAL's own steps follow Classif's in TensorBoard
         return score
+
+
+class _PointScore(ScoreFunction):
+    """Scores looked up in a ``[P, A]`` table over a fixed set of states (the boosting points),
+    so the RCAL criterion and every constraint can be differentiated point by point."""
+
+    def __init__(self, values: Tensor, position: Tensor) -> None:
+        super().__init__()
+        self.values, self.position, self.n_actions = values, position, values.shape[1]
+
+    def forward(self, states: Tensor) -> Tensor:
+        return self.values[self.position[states]]
+
+    def table(self, n_states: int) -> Tensor:
+        return self.values[self.position[:n_states]]
+
+
+class BoostedRCALTrainer(ClassifTrainer):
+    """Boosted RCAL (the RCAL paper's nonparametric form; SPEC section 7).
+
+    Functional subgradient descent: at step t, the subgradient ``g`` of the criterion with respect
+    to the scores at every (s, a) of the points (all states when the model is known; else the
+    states of D_CE ∪ D_R and their successors) is fitted by a regression tree ``h_t`` on (state
+    input, one-hot action), normalised to unit RMS, and ``Q <- Q - alpha_t h_t`` with
+    ``alpha_t = step_scale / (t + 1)``. As linear RCAL, it first boosts the Classif criterion
+    (``classif_steps``), then adds ``lam * L1Sparsity`` (and any extra constraint). The best
+    iterate of each phase (a prefix of the ensemble) is kept. Tabular (integer) states only.
+
+    Boosting is not a torch optimiser, so this trainer runs its functional loop in
+    :meth:`build_score` and returns a fitted :class:`~lfd_torch.scores.BoostedScore`; it logs the
+    same tags as the base loop.
+    """
+
+    name = "rcal-boosted"
+
+    def __init__(
+        self,
+        *,
+        features: StateFeatures,
+        lam: float = 0.1,
+        steps: int = 100,
+        classif_steps: int | None = None,
+        max_depth: int | None = 6,
+        step_scale: float = 1.0,
+        extra_constraints: Sequence[tuple[RewardConstraint, float]] = (),
+        **kwargs: object,
+    ) -> None:
+        if lam < 0:
+            raise ValueError(f"lam must be >= 0, got {lam}")
+        super().__init__(
+            constraints=[(L1Sparsity(), lam), *extra_constraints],
+            steps=steps,
+            **kwargs,  # type: ignore[arg-type]
+        )
+        self.features = features
+        self.lam = lam
+        self.classif_steps = steps if classif_steps is None else classif_steps
+        self.max_depth = max_depth
+        self.step_scale = step_scale
+
+    def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module:
+        if batch.n_states is None or batch.expert.states.dtype.is_floating_point:
+            raise ValueError("boosted RCAL works on tabular (integer) states")
+        d_r = batch.transitions
+        if mdp is not None:
+            points = torch.arange(batch.n_states)
+        else:
+            points = torch.unique(torch.cat([batch.expert.states, d_r.states, d_r.next_states]))
+        position = torch.full((batch.n_states,), -1, dtype=torch.long)
+        position[points] = torch.arange(len(points))
+        score = BoostedScore(self.features, batch.n_actions)
+        design = score.design(points).numpy()
+        preds: list[Tensor] = []
+        self._boost(score, design, preds, position, batch, mdp, self.classif_steps, False, 0)
+        if any(w != 0 for _, w in self.constraints):
+            self._boost(
+                score, design, preds, position, batch, mdp, self.steps, True, self.classif_steps
+            )
+        self.steps = 0  # nothing left for the gradient loop of the base class
+        return score
+
+    def _boost(
+        self,
+        score: BoostedScore,
+        design: np.ndarray,
+        preds: list[Tensor],
+        position: Tensor,
+        batch: Batch,
+        mdp: TabularMDP | None,
+        n_steps: int,
+        constrained: bool,
+        offset: int,
+    ) -> None:
+        shape = (design.shape[0] // batch.n_actions, batch.n_actions)
+
+        def current() -> Tensor:
+            out = torch.zeros(shape, dtype=torch.float64)
+            for step, p in zip(score.steps[: score.n_used], preds[: score.n_used], strict=True):
+                out += step * p
+            return out
+
+        values = current()
+        best, best_n = math.inf, score.n_used
+        for t in range(n_steps + 1):
+            q = values.clone().requires_grad_(True)
+            point_score = _PointScore(q, position)
+            data = self.data_loss(point_score, batch, mdp)
+            constraint = torch.zeros((), dtype=torch.float64)
+            if constrained:
+                for c, weight in self.constraints:
+                    if weight != 0:
+                        constraint = constraint + weight * c.penalty(point_score, batch, mdp)
+            total = data + constraint
+            if not torch.isfinite(total):
+                raise FloatingPointError(f"{self.name}: the criterion became {total.item()}")
+            if total.item() < best - 1e-12 * max(1.0, abs(best)) or not math.isfinite(best):
+                best, best_n = total.item(), score.n_used
+            if t % self.log_every == 0 or t == n_steps:
+                self.logger.scalars(
+                    {
+                        "loss/total": total.item(),
+                        "loss/margin": data.item(),
+                        "loss/constraint": constraint.item(),
+                    },
+                    offset + t,
+                )
+            if t == n_steps:
+                break
+            (grad,) = torch.autograd.grad(total, q)
+            rms = grad.pow(2).mean().sqrt()
+            if rms.item() == 0:
+                break
+            target = (-grad / rms).reshape(-1).numpy()
+            tree = DecisionTreeRegressor(max_depth=self.max_depth, random_state=self.seed)
+            tree.fit(design, target)
+            pred = torch.as_tensor(tree.predict(design)).reshape(shape)
+            step = self.step_scale / (t + 1)
+            del preds[score.n_used :]
+            score.add(tree, step)
+            preds.append(pred)
+            values = values + step * pred
+        score.n_used = best_n

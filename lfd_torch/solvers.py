@@ -1,0 +1,198 @@
+"""MDP solvers behind one interface, for the trajectory-matching IRL algorithms (SPEC section 7).
+
+Proj, MWAL and MMP alternate "solve the MDP for a candidate reward" and "compare the feature
+expectations of its policy with the expert's". How both are done depends on the setting:
+
+- dynamics known: :class:`ExactSolver`, exact policy iteration with the model
+  (:func:`~lfd_torch.mdp.solve`) and exact feature expectations;
+- dynamics unknown: :class:`LSPISolver`, LSPI on D_R with the candidate reward recomputed at the
+  samples, and off-policy LSTD-mu on D_R for the feature expectations.
+
+Both answer for a tabular problem: a policy ``[S, A]`` over all states (uniform over the greedy set
+of the solver's Q, SPEC section 6) and ``mu^pi(rho)``, the mean over all states (rho uniform) of
+``sum_a pi(a|s) mu^pi(s, a)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol, runtime_checkable
+
+import torch
+from torch import Tensor
+
+from lfd_torch.batch_rl import (
+    LSPIResult,
+    RewardFeatures,
+    exact_feature_expectations,
+    lspi,
+    lstd_mu,
+)
+from lfd_torch.data import Transitions
+from lfd_torch.features import StateActionFeatures
+from lfd_torch.mdp import TabularMDP, solve
+from lfd_torch.setpolicy import greedy_policy
+
+__all__ = ["RewardLike", "Solver", "ExactSolver", "LSPISolver", "mean_feature_expectation"]
+
+# A reward table [S, A], or a function (states, actions) -> [N] (e.g. theta^T xi(s, a)).
+RewardLike = Tensor | Callable[[Tensor, Tensor], Tensor]
+
+
+@runtime_checkable
+class Solver(Protocol):
+    """An MDP solver of a tabular problem; ``calls`` counts the calls of :meth:`solve`."""
+
+    n_states: int
+    n_actions: int
+    calls: int
+
+    def q(self, reward: RewardLike) -> Tensor:
+        """The solver's estimate of ``Q*_reward`` at every (s, a), ``[S, A]``."""
+        ...
+
+    def solve(self, reward: RewardLike) -> Tensor:
+        """The policy ``[S, A]`` uniform over the greedy set of :meth:`q` (counts a call)."""
+        ...
+
+    def feature_expectations(self, policy: Tensor) -> Tensor:
+        """``mu^pi(rho)``, ``[k]``, of a policy ``[S, A]``."""
+        ...
+
+
+def mean_feature_expectation(policy: Tensor, mu_table: Tensor) -> Tensor:
+    """``mu^pi(rho) = mean_s sum_a pi(a|s) mu(s, a)`` for ``mu_table [S, A, k]`` (rho uniform)."""
+    return torch.einsum("sa,sak->k", policy.to(torch.float64), mu_table) / mu_table.shape[0]
+
+
+def _reward_table(reward: RewardLike, n_states: int, n_actions: int, device: torch.device) -> Tensor:
+    if isinstance(reward, Tensor):
+        if reward.shape != (n_states, n_actions):
+            raise ValueError(
+                f"a reward table must be [S, A] = [{n_states}, {n_actions}], got "
+                f"{tuple(reward.shape)}; pass a function (states, actions) -> [N] otherwise"
+            )
+        table = reward.to(device=device, dtype=torch.float64)
+    else:
+        s = torch.arange(n_states, device=device).repeat_interleave(n_actions)
+        a = torch.arange(n_actions, device=device).repeat(n_states)
+        table = reward(s, a).to(torch.float64).reshape(n_states, n_actions)
+    if not torch.isfinite(table).all():
+        raise ValueError("the candidate reward contains NaN or inf")
+    return table
+
+
+class ExactSolver:
+    """Known dynamics: exact policy iteration and exact feature expectations.
+
+    Args:
+        mdp: the model (unbatched); its own reward is ignored.
+        xi_table: the reward features ``xi(s, a)`` of every pair, ``[S, A, k]``.
+    """
+
+    def __init__(self, mdp: TabularMDP, xi_table: Tensor) -> None:
+        if mdp.batch_shape:
+            raise ValueError("ExactSolver takes one MDP, not a batch; loop over mdp[i]")
+        if xi_table.shape[:2] != (mdp.n_states, mdp.n_actions) or xi_table.dim() != 3:
+            raise ValueError(
+                f"xi_table must be [S, A, k] with S, A = {mdp.n_states}, {mdp.n_actions}, got "
+                f"{tuple(xi_table.shape)}"
+            )
+        self.mdp = mdp
+        self.xi_table = xi_table.to(device=mdp.device, dtype=torch.float64)
+        self.n_states, self.n_actions = mdp.n_states, mdp.n_actions
+        self.calls = 0
+
+    def q(self, reward: RewardLike) -> Tensor:
+        return solve(self.mdp, _reward_table(reward, *self._shape())).q
+
+    def solve(self, reward: RewardLike) -> Tensor:
+        self.calls += 1
+        return greedy_policy(self.q(reward))
+
+    def feature_expectations(self, policy: Tensor) -> Tensor:
+        mu = exact_feature_expectations(self.mdp, policy, self.xi_table)
+        return mean_feature_expectation(policy, mu)
+
+    def _shape(self) -> tuple[int, int, torch.device]:
+        return self.n_states, self.n_actions, self.mdp.device
+
+
+class LSPISolver:
+    """Unknown dynamics: LSPI on the transitions D_R, off-policy LSTD-mu for ``mu^pi``.
+
+    Each call recomputes the rewards at the samples, ``r_i = R(s_i, a_i)`` (for a linear reward
+    ``theta^T xi(s_i, a_i)``), and runs LSPI from ``w = 0`` until ``||w' - w|| < tol`` or
+    ``max_iter`` iterations (SPEC section 7). Its policy over all states is the greedy one of
+    its Q at every state index.
+
+    Args:
+        data: D_R = D_E ∪ D_NE (states are integer indices).
+        phi: the run's state-action basis (also the LSTD-mu basis).
+        gamma: the discount.
+        xi: reward features ``(states, actions) -> [N, k]``.
+        n_states: the number of states (default: ``phi.psi.n_states``).
+        ridge: LSTDQ's ridge (SPEC: 1e-3 to 0.1; 1e-2 by default).
+        mu_ridge: LSTD-mu's ridge (SPEC section 7: 0.1).
+        tol, max_iter: LSPI's stopping rule.
+    """
+
+    def __init__(
+        self,
+        data: Transitions,
+        phi: StateActionFeatures,
+        gamma: float,
+        xi: RewardFeatures,
+        *,
+        n_states: int | None = None,
+        ridge: float = 1e-2,
+        mu_ridge: float = 0.1,
+        tol: float = 1e-2,
+        max_iter: int = 30,
+    ) -> None:
+        n_states = phi.psi.n_states if n_states is None else n_states
+        if n_states is None:
+            raise ValueError("LSPISolver needs the number of states: pass n_states=...")
+        if data.states.dtype.is_floating_point:
+            raise ValueError("LSPISolver needs integer state indices (a tabular problem)")
+        if ridge <= 0 or mu_ridge <= 0:
+            raise ValueError(f"ridges must be > 0, got ridge={ridge}, mu_ridge={mu_ridge}")
+        self.data, self.phi, self.gamma, self.xi = data, phi, float(gamma), xi
+        self.n_states, self.n_actions = int(n_states), phi.n_actions
+        self.ridge, self.mu_ridge, self.tol, self.max_iter = ridge, mu_ridge, tol, max_iter
+        self.calls = 0
+        self.last: LSPIResult | None = None
+        self._all_states = torch.arange(self.n_states, device=data.states.device)
+
+    def rewards_at_samples(self, reward: RewardLike) -> Tensor:
+        """``r_i = R(s_i, a_i)`` on D_R, ``[N]``."""
+        s, a = self.data.states, self.data.actions
+        if isinstance(reward, Tensor):
+            return _reward_table(reward, self.n_states, self.n_actions, s.device)[s, a]
+        return reward(s, a).to(torch.float64)
+
+    def q(self, reward: RewardLike) -> Tensor:
+        r = self.rewards_at_samples(reward)
+        if not torch.isfinite(r).all():
+            raise ValueError("the candidate reward contains NaN or inf")
+        self.last = lspi(
+            self.data,
+            self.phi,
+            r,
+            self.gamma,
+            ridge=self.ridge,
+            tol=self.tol,
+            max_iter=self.max_iter,
+        )
+        return self.last.q(self._all_states)
+
+    def solve(self, reward: RewardLike) -> Tensor:
+        self.calls += 1
+        return greedy_policy(self.q(reward))
+
+    def feature_expectations(self, policy: Tensor) -> Tensor:
+        pi = policy.to(device=self._all_states.device, dtype=torch.float64)
+        mu = lstd_mu(
+            self.data, self.phi, self.xi, self.gamma, policy=lambda s: pi[s], ridge=self.mu_ridge
+        )
+        return mean_feature_expectation(pi, mu(self._all_states))

@@ -1,0 +1,213 @@
+"""CSI: Cascaded Supervised IRL (paper, Section IV-A, Algorithm 2; SPEC section 7).
+
+Step 1 learns a score function Q by any score-based imitation learner (Classif, RCAL linear /
+MLP / boosted). Step 2 turns it into a reward: by Theorem 2, ``R = J*Q`` is the unique reward whose
+optimal Q-function is Q, so with the model the reward is exact (Eq. 11). Without it, ``J*Q`` is
+regressed from D_R: targets ``r_j = Q(s_j, a_j) - gamma max_b Q(s'_j, b)``, plus the authors'
+heuristic samples ``((s_i, a), r_min - 1)`` for every expert sample i and non-expert action a,
+which tell the regressor that unseen actions are worse. The paper's nonparametric CSI is boosted
+RCAL followed by a regression-tree head.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+from sklearn.tree import DecisionTreeRegressor
+from torch import Tensor, nn
+
+from lfd_torch.features import StateActionFeatures, StateFeatures
+from lfd_torch.losses import sampled_bellman_residual
+from lfd_torch.mdp import TabularMDP, j_star
+from lfd_torch.scores import BoostedScore, MLPScore, greedy_policy_of_score
+from trainers.base import Batch, FitResult, Trainer, seed_everything
+
+__all__ = ["RegressionHead", "RidgeHead", "TreeHead", "MLPHead", "CSITrainer", "csi_targets"]
+
+HeadName = Literal["exact", "ridge", "tree", "mlp"]
+
+
+class RegressionHead:
+    """Fits ``R(s, a)`` from samples; ``predict(states) -> [N, A]``."""
+
+    def fit(self, states: Tensor, actions: Tensor, targets: Tensor) -> RegressionHead:
+        raise NotImplementedError
+
+    def predict(self, states: Tensor) -> Tensor:
+        raise NotImplementedError
+
+
+class RidgeHead(RegressionHead):
+    """Least squares on the run's basis ``phi = psi ⊗ e_a`` with ridge ``lam`` (SPEC: 0.1)."""
+
+    def __init__(self, features: StateFeatures, n_actions: int, *, lam: float = 0.1) -> None:
+        self.phi, self.lam = StateActionFeatures(features, n_actions), lam
+
+    def fit(self, states: Tensor, actions: Tensor, targets: Tensor) -> RidgeHead:
+        f = self.phi(states, actions).to(torch.float64)
+        eye = torch.eye(f.shape[1], dtype=torch.float64)
+        self.w = torch.linalg.solve(f.T @ f + self.lam * eye, f.T @ targets.to(torch.float64))
+        return self
+
+    def predict(self, states: Tensor) -> Tensor:
+        return self.phi(states).to(torch.float64) @ self.w
+
+
+class TreeHead(RegressionHead):
+    """A CART regression tree on (state input, one-hot action)."""
+
+    def __init__(self, features: StateFeatures, n_actions: int, *, seed: int = 0, **tree_kwargs):
+        self.design = BoostedScore(features, n_actions).design
+        self.n_actions = n_actions
+        self.tree = DecisionTreeRegressor(random_state=seed, **tree_kwargs)
+
+    def fit(self, states: Tensor, actions: Tensor, targets: Tensor) -> TreeHead:
+        rows = self.design(states).reshape(len(states), self.n_actions, -1)
+        x = rows[torch.arange(len(states)), actions].numpy()
+        self.tree.fit(x, targets.detach().numpy())
+        return self
+
+    def predict(self, states: Tensor) -> Tensor:
+        out = self.tree.predict(self.design(states).numpy())
+        return torch.as_tensor(out).reshape(len(states), self.n_actions)
+
+
+class MLPHead(RegressionHead):
+    """A neural regression head: an MLP over the basis, ``[A]`` outputs, trained by MSE (Adam)."""
+
+    def __init__(
+        self,
+        features: StateFeatures,
+        n_actions: int,
+        *,
+        hidden: Sequence[int] = (64, 64),
+        steps: int = 500,
+        lr: float = 1e-2,
+        seed: int = 0,
+    ) -> None:
+        self.net = MLPScore(
+            features, n_actions, hidden=hidden, generator=torch.Generator().manual_seed(seed)
+        )
+        self.steps, self.lr, self.seed = steps, lr, seed
+
+    def fit(self, states: Tensor, actions: Tensor, targets: Tensor) -> MLPHead:
+        seed_everything(self.seed)
+        opt = torch.optim.Adam(self.net.parameters(), lr=self.lr)
+        y = targets.detach().to(torch.float32)
+        for _ in range(self.steps):
+            opt.zero_grad()
+            pred = self.net(states).gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+            nn.functional.mse_loss(pred, y).backward()
+            opt.step()
+        return self
+
+    def predict(self, states: Tensor) -> Tensor:
+        with torch.no_grad():
+            return self.net(states).to(torch.float64)
+
+
+def csi_targets(
+    score: nn.Module, batch: Batch, *, heuristic: bool = True
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The regression set of CSI's step 2: ``(states, actions, targets)``.
+
+    ``r_j = Q(s_j, a_j) - gamma max_b Q(s'_j, b)`` on D_R, and with ``heuristic`` the samples
+    ``((s_i, a), r_min - 1)`` for every expert sample i and every ``a != a_i``.
+    """
+    d_r = batch.transitions
+    with torch.no_grad():
+        q_sa = score(d_r.states).gather(-1, d_r.actions.unsqueeze(-1)).squeeze(-1)
+        r = sampled_bellman_residual(q_sa, score(d_r.next_states), batch.gamma).to(torch.float64)
+    states, actions, targets = d_r.states, d_r.actions, r
+    if heuristic:
+        d_e, n_a = batch.expert, batch.n_actions
+        others = torch.arange(n_a).expand(len(d_e), n_a)
+        mask = others != d_e.actions.unsqueeze(-1)
+        extra_s = d_e.states.unsqueeze(-1).expand(-1, n_a)[mask]
+        extra_a = others[mask]
+        states = torch.cat([states, extra_s])
+        actions = torch.cat([actions, extra_a])
+        targets = torch.cat(
+            [targets, torch.full((len(extra_a),), r.min().item() - 1.0, dtype=torch.float64)]
+        )
+    return states, actions, targets
+
+
+class CSITrainer(Trainer):
+    """CSI = a score trainer (step 1) + a regression head (step 2).
+
+    Args:
+        score_trainer: any trainer returning a score function (Classif, RCAL, boosted RCAL).
+        head: ``exact`` (``J*Q`` with the model), ``ridge``, ``tree``, ``mlp``, or a
+            :class:`RegressionHead` instance.
+        features: the head's input basis (ridge: the run's basis; tree: coordinates).
+        heuristic: add the authors' non-expert-action samples (on by default).
+        **kwargs: the :class:`~trainers.base.Trainer` options (seed, device, logger, ...).
+    """
+
+    name = "csi"
+
+    def __init__(
+        self,
+        *,
+        score_trainer: Trainer,
+        head: HeadName | RegressionHead = "exact",
+        features: StateFeatures | None = None,
+        heuristic: bool = True,
+        head_kwargs: dict | None = None,
+        **kwargs: object,
+    ) -> None:
+        super().__init__(steps=0, **kwargs)  # type: ignore[arg-type]
+        if isinstance(head, str) and head not in ("exact", "ridge", "tree", "mlp"):
+            raise ValueError(f"head must be exact, ridge, tree or mlp, got {head!r}")
+        if isinstance(head, str) and head != "exact" and features is None:
+            raise ValueError(f"the {head} head needs features=... (its input basis)")
+        self.score_trainer = score_trainer
+        self.head = head
+        self.features = features
+        self.heuristic = heuristic
+        self.head_kwargs = dict(head_kwargs or {})
+
+    def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module | None:
+        # step 1: imitation; its score function is frozen for step 2
+        step1 = self.score_trainer.fit(batch, mdp=mdp)
+        self.step1_metrics = step1.metrics
+        return step1.score
+
+    def _make_head(self, n_actions: int) -> RegressionHead:
+        if isinstance(self.head, RegressionHead):
+            return self.head
+        assert self.features is not None
+        kinds = {"ridge": RidgeHead, "tree": TreeHead, "mlp": MLPHead}
+        kwargs = dict(self.head_kwargs)
+        if self.head != "ridge":
+            kwargs.setdefault("seed", self.seed)
+        return kinds[self.head](self.features, n_actions, **kwargs)
+
+    def finish(self, score: nn.Module | None, batch: Batch, mdp: TabularMDP | None) -> FitResult:
+        if score is None or batch.n_states is None:
+            raise ValueError("CSI needs a score function and a tabular problem (n_states)")
+        all_states = torch.arange(batch.n_states, device=batch.expert.states.device)
+        if self.head == "exact":
+            if mdp is None:
+                raise ValueError(
+                    "the exact head computes R = J*Q with the model: pass mdp (known "
+                    "dynamics) or choose a regression head (ridge, tree, mlp)"
+                )
+            with torch.no_grad():
+                reward = j_star(mdp, score(all_states).to(torch.float64))  # Eq. (11)
+        else:
+            states, actions, targets = csi_targets(score, batch, heuristic=self.heuristic)
+            head = self._make_head(batch.n_actions).fit(states, actions, targets)
+            reward = head.predict(all_states)
+        if not torch.isfinite(reward).all():
+            raise FloatingPointError("CSI's reward is not finite; check the score function")
+        return FitResult(
+            score=score,
+            policy=greedy_policy_of_score(score, batch.n_states),
+            reward=reward.detach(),
+            policy_suffix="_policy",
+            metrics={f"step1_{k}": v for k, v in self.step1_metrics.items() if k == "seconds"},
+        )
