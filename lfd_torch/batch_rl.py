@@ -98,13 +98,19 @@ def monte_carlo_mu(data: Transitions, xi: RewardFeatures, gamma: float) -> Tenso
     feats = xi(data.states, data.actions).to(torch.float64)
     order = torch.argsort(data.trajectory_ids * (int(data.steps.max()) + 1) + data.steps)
     tid, step, f = data.trajectory_ids[order], data.steps[order], feats[order]
-    out = torch.zeros_like(f)
-    acc = torch.zeros(f.shape[1], dtype=f.dtype, device=f.device)
-    # walk backwards: reset the running sum where a new trajectory (or a step gap) begins
-    for i in range(len(f) - 1, -1, -1):
-        last = i == len(f) - 1 or tid[i + 1] != tid[i] or step[i + 1] != step[i] + 1
-        acc = f[i] if last else f[i] + gamma * acc
-        out[i] = acc
+    n = len(f)
+    # runs of consecutive steps of one trajectory; a gap in the steps starts a new run
+    start = torch.ones(n, dtype=torch.bool, device=f.device)
+    start[1:] = (tid[1:] != tid[:-1]) | (step[1:] != step[:-1] + 1)
+    run_first = torch.cummax(torch.where(start, torch.arange(n, device=f.device), 0), 0).values
+    rank = torch.arange(n, device=f.device) - run_first
+    has_next = torch.zeros(n, dtype=torch.bool, device=f.device)
+    has_next[:-1] = ~start[1:]
+    out = f.clone()
+    # G_t = f_t + gamma G_{t+1}: one vector step per position, from the end of the runs back
+    for r in range(int(rank.max()), -1, -1):
+        idx = torch.nonzero((rank == r) & has_next).squeeze(-1)
+        out[idx] = f[idx] + gamma * out[idx + 1]
     result = torch.empty_like(out)
     result[order] = out
     return result

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from lfd_torch.data import DataError, Transitions, sample_mdp, uniform_policy
-from lfd_torch.evaluation import expert_value, normalized_error
+from lfd_torch.evaluation import expert_value, normalized_error, normalized_error_of_reward
 from lfd_torch.features import (
     CoordinateFeatures,
     ObservationFeatures,
@@ -42,6 +42,8 @@ from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import LinearScore, MLPScore, ScoreFunction
 
 GARNET_ENV = "lfd/Garnet-v0"
+ALGOS = ("classif", "tree", "rcal", "csi", "scirl")
+IRL_ALGOS = ("csi", "scirl")
 
 
 def _f(default: Any, help: str, **extra: Any) -> Any:
@@ -53,7 +55,7 @@ def _f(default: Any, help: str, **extra: Any) -> Any:
 class TrainConfig:
     """Everything a run depends on; every field is a flag (``n_dims`` -> ``--n-dims``)."""
 
-    algo: str = _f("rcal", "learner", choices=("classif", "tree", "rcal"))
+    algo: str = _f("rcal", "learner", choices=ALGOS)
     env: str = _f(GARNET_ENV, "Gymnasium env id (another id needs --demos)")
     n_dims: int = _f(2, "Garnet grid dimension d (N_S = 10^d)")
     garnet_seed: int = _f(0, "seed naming the Garnet MDP")
@@ -61,7 +63,11 @@ class TrainConfig:
     features: str = _f(
         "tabular", "state basis (coords: raw coordinates)", choices=("tabular", "rbf", "coords")
     )
-    score: str = _f("linear", "score function", choices=("linear", "mlp"))
+    score: str = _f(
+        "linear",
+        "score function (boosted: RCAL's regression-tree ensemble)",
+        choices=("linear", "mlp", "boosted"),
+    )
     hidden: str = _f("64,64", "MLP hidden widths, comma separated")
     known_dynamics: bool = _f(True, "the learner sees the model (else only samples D_NE)")
     expert_trajectories: int = _f(5, "L_E: expert trajectories")
@@ -69,6 +75,20 @@ class TrainConfig:
     nonexpert_trajectories: int = _f(200, "L_NE: random-policy trajectories")
     nonexpert_horizon: int = _f(5, "H_NE: transitions per random trajectory")
     lam: float = _f(0.1, "RCAL's lambda on mean |J*Q|")
+    csi_score: str = _f("rcal", "CSI step 1: the score learner", choices=("classif", "rcal"))
+    csi_head: str | None = _f(
+        None,
+        "CSI step 2 (default: exact with known dynamics, else ridge)",
+        choices=("exact", "ridge", "tree", "mlp"),
+    )
+    csi_heuristic: bool = _f(True, "CSI: add the authors' samples for non-expert actions")
+    mu: str = _f("lstd", "SCIRL's expert feature expectations", choices=("lstd", "mc"))
+    reward_features: str = _f(
+        "state",
+        "reward features xi of SCIRL and trajectory matching",
+        choices=("state", "state-action"),
+    )
+    boost_depth: int = _f(6, "max depth of each regression tree of boosted RCAL")
     steps: int = _f(300, "optimisation steps")
     optimizer: str = _f("subgradient", "optimiser", choices=("subgradient", "adam"))
     lr: float | None = _f(None, "step scale (subgradient: 3) or learning rate (adam: 1e-2)")
@@ -236,8 +256,19 @@ def make_score(cfg: TrainConfig, features: StateFeatures, n_actions: int) -> Sco
     return LinearScore(features, n_actions)
 
 
+def _tree_input(problem: Problem) -> StateFeatures:
+    """What trees split on: the grid coordinates (paper), else the observations or the index."""
+    if problem.obs_dim is not None:
+        return ObservationFeatures(problem.obs_dim)
+    if problem.coords is not None:
+        return CoordinateFeatures(problem.coords)
+    assert problem.n_states is not None
+    return CoordinateFeatures(np.arange(problem.n_states)[:, None])
+
+
 def make_trainer(cfg: TrainConfig, problem: Problem, logger: RunLogger) -> Any:
-    from trainers import ClassifTrainer, RCALTrainer, TreeTrainer
+    """The learner ``cfg`` names, wired to the run's basis, logger, seed and device."""
+    import trainers as T
 
     common: dict[str, Any] = {
         "seed": cfg.seed,
@@ -245,38 +276,70 @@ def make_trainer(cfg: TrainConfig, problem: Problem, logger: RunLogger) -> Any:
         "logger": logger,
         "progress": False if cfg.no_progress else None,
     }
-    if cfg.algo == "tree":
-        feats = (
-            ObservationFeatures(problem.obs_dim)
-            if problem.obs_dim is not None
-            else CoordinateFeatures(
-                problem.coords
-                if problem.coords is not None
-                else np.arange(problem.n_states)[:, None]
-            )
-        )
-        return TreeTrainer(features=feats, **common)
-    features = make_features(cfg, problem)
-    score = make_score(cfg, features, problem.n_actions)
     optim: dict[str, Any] = {
         "steps": cfg.steps,
         "optimizer": cfg.optimizer,
         "lr": cfg.lr,
         "patience": cfg.patience,
     }
-    if cfg.algo == "classif":
-        return ClassifTrainer(score=score, **optim, **common)
-    return RCALTrainer(score=score, lam=cfg.lam, **optim, **common)
+    if cfg.algo == "tree":
+        return T.TreeTrainer(features=_tree_input(problem), **common)
+    if cfg.algo == "scirl":
+        return T.SCIRLTrainer(
+            features=make_features(cfg, problem),
+            mu=cfg.mu,
+            reward_features=cfg.reward_features,
+            **optim,
+            **common,
+        )
+
+    def score_learner(kind: str) -> Any:
+        if cfg.score == "boosted":
+            return T.BoostedRCALTrainer(
+                features=_tree_input(problem),
+                lam=cfg.lam if kind == "rcal" else 0.0,
+                steps=cfg.steps,
+                max_depth=cfg.boost_depth,
+                **common,
+            )
+        score = make_score(cfg, make_features(cfg, problem), problem.n_actions)
+        if kind == "classif":
+            return T.ClassifTrainer(score=score, **optim, **common)
+        return T.RCALTrainer(score=score, lam=cfg.lam, **optim, **common)
+
+    if cfg.algo in ("classif", "rcal"):
+        return score_learner(cfg.algo)
+    # CSI: step 1 a score learner, step 2 a head
+    head = cfg.csi_head or ("exact" if cfg.known_dynamics and problem.mdp is not None else "ridge")
+    if head == "exact" and not (cfg.known_dynamics and problem.mdp is not None):
+        raise UsageError("--csi-head exact needs the model: use --known-dynamics on a model env")
+    head_input = _tree_input(problem) if head == "tree" else make_features(cfg, problem)
+    return T.CSITrainer(
+        score_trainer=score_learner(cfg.csi_score),
+        head=head,
+        features=head_input,
+        heuristic=cfg.csi_heuristic,
+        **common,
+    )
 
 
 # ------------------------------------------------------------------------------------ evaluation
-def make_evaluator(
-    cfg: TrainConfig, problem: Problem
-) -> Callable[[torch.Tensor], dict[str, float]]:
-    if problem.mdp is not None:
-        v_e = expert_value(problem.mdp)
-        return lambda pi: {"T": float(normalized_error(problem.mdp, pi, v_expert=v_e))}
-    return lambda pi: {}
+class Evaluator:
+    """Scores policies and rewards on the true model (the learner never sees it)."""
+
+    def __init__(self, mdp: TabularMDP | None) -> None:
+        self.mdp = mdp
+        self.v_expert = None if mdp is None else expert_value(mdp)
+
+    def policy(self, pi: torch.Tensor) -> dict[str, float]:
+        if self.mdp is None:
+            return {}
+        return {"T": float(normalized_error(self.mdp, pi.cpu(), v_expert=self.v_expert))}
+
+    def reward(self, reward: torch.Tensor) -> float:
+        assert self.mdp is not None
+        r = reward.detach().cpu().to(torch.float64)
+        return float(normalized_error_of_reward(self.mdp, r, v_expert=self.v_expert))
 
 
 def rollout_returns(env: Any, act: Callable[[Any], int], episodes: int, seed: int) -> np.ndarray:
@@ -322,8 +385,13 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
             problem.expert, problem.transitions, problem.n_actions, problem.gamma, problem.n_states
         )
         model = problem.mdp if (cfg.known_dynamics and problem.mdp is not None) else None
-        result = trainer.fit(batch, mdp=model, evaluate=make_evaluator(cfg, problem))
+        evaluator = Evaluator(problem.mdp)
+        result = trainer.fit(batch, mdp=model, evaluate=evaluator.policy)
         metrics = dict(result.metrics)
+        if result.reward is not None and problem.mdp is not None:
+            # IRL: the paper's T re-optimises the learned reward exactly with the true model
+            metrics["T"] = evaluator.reward(result.reward)
+            logger.scalar("eval/T", metrics["T"], trainer.log_offset + trainer.steps)
         if problem.mdp is None and problem.env is not None and result.score is not None:
             score = result.score
 
@@ -362,6 +430,9 @@ def summary_line(cfg: TrainConfig, metrics: dict[str, Any]) -> str:
         parts.append(f"T={metrics['T']:.4f}")
     if "return_mean" in metrics:
         parts.append(f"return={metrics['return_mean']:.3f}±{metrics['return_std']:.3f}")
+    for key in ("T_policy", "T_mixture"):
+        if key in metrics:
+            parts.append(f"{key}={metrics[key]:.4f}")
     if "train_accuracy" in metrics:
         parts.append(f"train_accuracy={metrics['train_accuracy']:.3f}")
     parts.append(f"{metrics['seconds']:.1f}s -> {metrics['out']}")

@@ -1,0 +1,122 @@
+"""LSTD-mu and Monte-Carlo feature expectations against the exact ones computed with the model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from envs import make_garnet
+from lfd_torch.batch_rl import exact_feature_expectations, lstd_mu, monte_carlo_mu
+from lfd_torch.data import Transitions, sample_mdp
+from lfd_torch.features import StateActionFeatures, TabularFeatures
+from lfd_torch.mdp import q_pi
+from tests.conftest import random_mdp
+
+
+@pytest.fixture(scope="module")
+def garnet():
+    return make_garnet(2, seed=0)
+
+
+def _state_xi(psi: TabularFeatures):
+    return lambda s, a: psi(s)
+
+
+def test_exact_feature_expectations_are_q_functions_of_each_feature(
+    rng: np.random.Generator,
+) -> None:
+    # mu^pi[..., j] is Q^pi of the reward xi[..., j]: check against q_pi, feature by feature.
+    mdp = random_mdp(rng, 15, 3, 2)
+    pi = torch.as_tensor(rng.dirichlet(np.ones(3), size=15))
+    xi = torch.as_tensor(rng.normal(size=(15, 3, 4)))
+    mu = exact_feature_expectations(mdp, pi, xi)
+    for j in range(4):
+        torch.testing.assert_close(mu[..., j], q_pi(mdp, pi, xi[..., j]), rtol=0, atol=1e-10)
+
+
+def test_lstd_mu_converges_to_the_exact_expert_feature_expectations(garnet) -> None:
+    psi = TabularFeatures(100)
+    phi = StateActionFeatures(psi, 5)
+    xi_table = psi.all_states()[:, None, :].expand(100, 5, 100)
+    exact = exact_feature_expectations(garnet.mdp, garnet.expert_policy, xi_table)
+    s, a = torch.arange(100), garnet.expert_actions
+    errors = []
+    for n_traj in (200, 1000):
+        d = sample_mdp(
+            garnet.mdp,
+            garnet.expert_policy,
+            n_trajectories=n_traj,
+            horizon=50,
+            rng=0,
+            start_states=np.arange(100).repeat(n_traj // 100),
+        )
+        est = lstd_mu(d, phi, _state_xi(psi), 0.9)(s, a)
+        rel = (est - exact[s, a]).abs().sum(-1) / exact[s, a].abs().sum(-1)
+        visits = torch.bincount(d.states, minlength=100)
+        errors.append((rel.mean().item(), rel[visits >= 100].max().item()))
+    # With the tabular basis LSTD-mu is the certainty-equivalence estimate: its error falls like
+    # 1/sqrt(visits). Measured (seed 0): mean relative L1 error 0.155 -> 0.068 from 10k to 50k
+    # transitions, and 0.085 at the states visited >= 100 times; the ridge 0.1 is negligible
+    # against such counts. The bounds leave room for a factor ~1.5 of the expected 1/sqrt(5).
+    assert errors[1][0] < 0.8 * errors[0][0]
+    assert errors[1][0] < 0.1
+    assert errors[1][1] < 0.15
+
+
+def test_monte_carlo_agrees_with_the_exact_expectation(garnet) -> None:
+    psi = TabularFeatures(100)
+    xi_table = psi.all_states()[:, None, :].expand(100, 5, 100)
+    exact = exact_feature_expectations(garnet.mdp, garnet.expert_policy, xi_table)
+    n = 2000
+    d = sample_mdp(
+        garnet.mdp,
+        garnet.expert_policy,
+        n_trajectories=n,
+        horizon=150,
+        rng=1,
+        start_states=np.full(n, 7),
+    )
+    sums = monte_carlo_mu(d, _state_xi(psi), 0.9)[d.steps == 0]  # [n, 100]
+    target = exact[7, garnet.expert_actions[7]]
+    # one-hot features: every discounted sum adds up to sum_t 0.9^t = 10 (less 0.9^150 * 10)
+    torch.testing.assert_close(sums.sum(-1), torch.full((n,), 10 * (1 - 0.9**150)).double())
+    # projections on fixed directions (the expert's value among them) average many features, so
+    # the central limit theorem applies: each within 4 standard errors (truncation < 1e-5)
+    directions = torch.cat(
+        [
+            garnet.mdp.reward[:, :1].T,
+            torch.as_tensor(np.random.default_rng(3).normal(size=(3, 100))),
+        ]
+    )
+    proj, proj_exact = sums @ directions.T, directions @ target
+    se = proj.std(0) / np.sqrt(n)
+    assert bool(((proj.mean(0) - proj_exact).abs() <= 4 * se + 1e-5).all())
+
+
+def test_monte_carlo_sums_by_hand() -> None:
+    # one trajectory of three steps with scalar features 1, 2, 4, gamma = 0.5:
+    # returns 1 + 0.5 * 2 + 0.25 * 4 = 3, 2 + 0.5 * 4 = 4, 4; a second trajectory of one step: 8
+    d = Transitions.from_numpy(
+        states=np.array([0, 1, 2, 3]),
+        actions=np.zeros(4, dtype=np.int64),
+        next_states=np.array([1, 2, 3, 3]),
+        trajectory_ids=np.array([0, 0, 0, 1]),
+        steps=np.array([0, 1, 2, 0]),
+    )
+    values = torch.tensor([1.0, 2.0, 4.0, 8.0], dtype=torch.float64)
+    out = monte_carlo_mu(d, lambda s, a: values[s].unsqueeze(-1), 0.5)
+    torch.testing.assert_close(out.squeeze(-1), torch.tensor([3.0, 4.0, 4.0, 8.0]).double())
+
+
+def test_on_policy_lstd_needs_two_step_trajectories() -> None:
+    d = Transitions.from_numpy(
+        states=np.array([0]),
+        actions=np.array([0]),
+        next_states=np.array([1]),
+        trajectory_ids=np.array([0]),
+        steps=np.array([0]),
+    )
+    psi = TabularFeatures(2)
+    with pytest.raises(ValueError, match="at least two transitions"):
+        lstd_mu(d, StateActionFeatures(psi, 1), _state_xi(psi), 0.9)

@@ -1,0 +1,280 @@
+"""Trajectory matching IRL (Proj, MWAL, MMP): the loop they share (paper, Section V; SPEC 7).
+
+These algorithms build a linear reward ``R_theta(s, a) = theta^T xi(s, a)`` whose optimal policies
+have feature expectations ``mu^pi(rho)`` ever closer to the expert's ``mu_E(rho)``. Each of the
+``n_iterations`` steps (paper: 10) solves one MDP for a candidate reward and measures the feature
+expectations of its policy; the algorithms differ only in how they pick the next reward and
+what they return, which are the hooks of :class:`TrajectoryMatchingTrainer`:
+
+- :meth:`~TrajectoryMatchingTrainer.start`: initialise (may evaluate a first policy);
+- :meth:`~TrajectoryMatchingTrainer.candidate`: the reward table to plan against at step t;
+- :meth:`~TrajectoryMatchingTrainer.update`: take in the solver's policy and its ``mu``; return
+  the feature expectations of the algorithm's current output (logged as ``train/feature_gap``);
+- :meth:`~TrajectoryMatchingTrainer.outcome`: the final ``theta`` and, for Proj and MWAL, the
+  mixture of the iterates' policies.
+
+The MDP solver is the setting's (:mod:`lfd_torch.solvers`): exact with the model, LSPI on D_R
+without it. Reward features are state-only by default, ``xi(s, a) = psi(s)`` (as SCIRL, SPEC 7),
+or ``psi(s) ⊗ e_a``; ``psi`` is the run's basis, also used by LSPI and LSTD-mu.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import torch
+from torch import Tensor
+
+from lfd_torch.batch_rl import RewardFeatures, lstd_mu, monte_carlo_mu
+from lfd_torch.data import Transitions
+from lfd_torch.features import StateActionFeatures, StateFeatures
+from lfd_torch.mdp import TabularMDP
+from lfd_torch.solvers import ExactSolver, LSPISolver, Solver
+from trainers.base import Batch, FitResult, Trainer
+
+__all__ = [
+    "RewardFeatureKind",
+    "ExpertMuMethod",
+    "Problem",
+    "Outcome",
+    "TrajectoryMatchingRun",
+    "TrajectoryMatchingTrainer",
+    "make_reward_features",
+    "reward_feature_table",
+    "expert_feature_expectations",
+]
+
+RewardFeatureKind = Literal["state", "state-action"]
+ExpertMuMethod = Literal["lstd", "monte-carlo", "oracle"]
+
+
+def make_reward_features(
+    psi: StateFeatures, n_actions: int, kind: RewardFeatureKind = "state"
+) -> RewardFeatures:
+    """``xi(s, a) = psi(s)`` (``state``) or ``psi(s) ⊗ e_a`` (``state-action``), float64."""
+    if kind == "state":
+        return lambda states, actions: psi(states).to(torch.float64)
+    if kind == "state-action":
+        phi = StateActionFeatures(psi, n_actions)
+        return lambda states, actions: phi(states, actions).to(torch.float64)
+    raise ValueError(f"reward_features must be 'state' or 'state-action', got {kind!r}")
+
+
+def reward_feature_table(
+    xi: RewardFeatures, n_states: int, n_actions: int, device: torch.device | str = "cpu"
+) -> Tensor:
+    """``xi`` at every (s, a), ``[S, A, k]``."""
+    s = torch.arange(n_states, device=device).repeat_interleave(n_actions)
+    a = torch.arange(n_actions, device=device).repeat(n_states)
+    return xi(s, a).to(torch.float64).reshape(n_states, n_actions, -1)
+
+
+def expert_feature_expectations(
+    expert: Transitions,
+    phi: StateActionFeatures,
+    xi: RewardFeatures,
+    gamma: float,
+    *,
+    method: Literal["lstd", "monte-carlo"] = "lstd",
+    ridge: float = 0.1,
+) -> Tensor:
+    """``mu_E(rho)``: the mean over the expert's trajectory start states of its estimate at
+    ``(s_0, a_0)`` (SPEC 7), by on-policy LSTD-mu on D_E or by Monte-Carlo sums. ``[k]``."""
+    starts = expert.trajectory_starts()
+    s0, a0 = expert.states[starts], expert.actions[starts]
+    if method == "lstd":
+        return lstd_mu(expert, phi, xi, gamma, ridge=ridge)(s0, a0).mean(0)
+    if method == "monte-carlo":
+        return monte_carlo_mu(expert, xi, gamma)[starts].mean(0)
+    raise ValueError(f"method must be 'lstd' or 'monte-carlo', got {method!r}")
+
+
+@dataclass
+class Problem:
+    """What the algorithm's hooks see: the solver, ``xi`` over all pairs ``[S, A, k]``, the
+    expert's ``mu_E(rho)`` ``[k]``, the data and the discount."""
+
+    solver: Solver
+    xi_table: Tensor
+    mu_expert: Tensor
+    batch: Batch
+
+    @property
+    def gamma(self) -> float:
+        return float(self.batch.gamma)
+
+    def reward(self, theta: Tensor) -> Tensor:
+        """``R_theta = theta^T xi`` over all (s, a), ``[S, A]``."""
+        return self.xi_table @ theta
+
+
+@dataclass
+class Outcome:
+    """An algorithm's answer: the reward parameters, and (Proj, MWAL) mixture weights ``[n]``
+    over policies ``[n, S, A]``."""
+
+    theta: Tensor
+    weights: Tensor | None = None
+    policies: Tensor | None = None
+
+
+@dataclass
+class TrajectoryMatchingRun:
+    """The last run, kept on the trainer for inspection: every iterate's policy and ``mu``."""
+
+    mu_expert: Tensor
+    policies: list[Tensor] = field(default_factory=list)
+    mus: list[Tensor] = field(default_factory=list)
+    gaps: list[float] = field(default_factory=list)
+    outcome: Outcome | None = None
+
+
+class TrajectoryMatchingTrainer(Trainer):
+    """Base class of Proj, MWAL and MMP: exactly ``n_iterations`` solves of candidate rewards.
+
+    Args:
+        features: the run's state basis ``psi`` (reward features, LSPI and LSTD-mu basis).
+        n_iterations: MDP solves in the loop (paper: 10). MMP's output policy costs one more.
+        reward_features: ``state`` (``xi = psi(s)``, default) or ``state-action``.
+        expert_mu: ``lstd`` (LSTD-mu on D_E, default), ``monte-carlo``, or ``oracle`` (exact
+            ``mu`` of ``expert_policy`` with the model: for tests only).
+        expert_policy: ``[S, A]``, only for ``expert_mu="oracle"``.
+        lspi_ridge: LSTDQ's ridge when the dynamics are unknown (SPEC: 1e-3 to 0.1).
+        mu_ridge: LSTD-mu's ridge (expert and, off-policy, candidate policies; SPEC: 0.1).
+        lspi_tol, lspi_max_iter: LSPI's stopping rule (SPEC: 1e-2, 30).
+        **kwargs: the :class:`~trainers.base.Trainer` options (seed, device, logger, ...).
+    """
+
+    name = "trajectory-matching"
+    mixture = False  # Proj and MWAL output a mixture of policies
+
+    def __init__(
+        self,
+        *,
+        features: StateFeatures,
+        n_iterations: int = 10,
+        reward_features: RewardFeatureKind = "state",
+        expert_mu: ExpertMuMethod = "lstd",
+        expert_policy: Tensor | None = None,
+        lspi_ridge: float = 1e-2,
+        mu_ridge: float = 0.1,
+        lspi_tol: float = 1e-2,
+        lspi_max_iter: int = 30,
+        **kwargs: object,
+    ) -> None:
+        super().__init__(steps=0, **kwargs)  # type: ignore[arg-type]
+        if n_iterations < 1:
+            raise ValueError(f"n_iterations must be >= 1, got {n_iterations}")
+        if reward_features not in ("state", "state-action"):
+            raise ValueError(
+                f"reward_features must be 'state' or 'state-action', got {reward_features!r}"
+            )
+        if expert_mu not in ("lstd", "monte-carlo", "oracle"):
+            raise ValueError(
+                f"expert_mu must be 'lstd', 'monte-carlo' or 'oracle', got {expert_mu!r}"
+            )
+        if (expert_mu == "oracle") != (expert_policy is not None):
+            raise ValueError("expert_policy=... goes with expert_mu='oracle', and only with it")
+        self.features = features
+        self.n_iterations = n_iterations
+        self.reward_features = reward_features
+        self.expert_mu = expert_mu
+        self.expert_policy = expert_policy
+        self.lspi_ridge, self.mu_ridge = lspi_ridge, mu_ridge
+        self.lspi_tol, self.lspi_max_iter = lspi_tol, lspi_max_iter
+        self.last_run: TrajectoryMatchingRun | None = None
+
+    # ------------------------------------------------------------------ hooks
+    def start(self, problem: Problem) -> None:
+        """Initialise the algorithm's state before the first solve."""
+
+    def candidate(self, t: int, problem: Problem) -> Tensor:
+        """The reward table ``[S, A]`` to solve at step ``t`` (1-based)."""
+        raise NotImplementedError
+
+    def update(self, t: int, policy: Tensor, mu: Tensor, problem: Problem) -> Tensor:
+        """Take in step ``t``'s policy and its ``mu^pi(rho)``; return the feature expectations
+        of the current output (the mixture's for Proj and MWAL)."""
+        raise NotImplementedError
+
+    def outcome(self, problem: Problem) -> Outcome:
+        """The final ``theta`` (and mixture)."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ the loop
+    def build_score(self, batch: Batch, mdp: TabularMDP | None) -> None:
+        return None  # nothing to optimise by gradient: the work is in finish
+
+    def problem(self, batch: Batch, mdp: TabularMDP | None) -> Problem:
+        """The setting's solver and ``mu_E``: exact with the model, LSPI / LSTD-mu without."""
+        n_states = batch.n_states or (mdp.n_states if mdp is not None else None)
+        if n_states is None:
+            raise ValueError(f"{self.name} needs a tabular problem: set Batch.n_states")
+        psi = self.features.to(self.device)
+        phi = StateActionFeatures(psi, batch.n_actions)
+        xi = make_reward_features(psi, batch.n_actions, self.reward_features)
+        xi_table = reward_feature_table(xi, n_states, batch.n_actions, self.device)
+        solver: Solver
+        if mdp is not None:
+            solver = ExactSolver(mdp, xi_table)
+        else:
+            solver = LSPISolver(
+                batch.transitions,
+                phi,
+                batch.gamma,
+                xi,
+                n_states=n_states,
+                ridge=self.lspi_ridge,
+                mu_ridge=self.mu_ridge,
+                tol=self.lspi_tol,
+                max_iter=self.lspi_max_iter,
+            )
+        if self.expert_mu == "oracle":
+            if mdp is None or self.expert_policy is None:
+                raise ValueError("expert_mu='oracle' needs the model: fit(batch, mdp=...)")
+            mu_e = ExactSolver(mdp, xi_table).feature_expectations(self.expert_policy)
+        else:
+            mu_e = expert_feature_expectations(
+                batch.expert, phi, xi, batch.gamma, method=self.expert_mu, ridge=self.mu_ridge
+            )
+        return Problem(solver, xi_table, mu_e, batch)
+
+    def finish(self, score: None, batch: Batch, mdp: TabularMDP | None) -> FitResult:
+        problem = self.problem(batch, mdp)
+        run = self.last_run = TrajectoryMatchingRun(problem.mu_expert)
+        history: list[dict[str, float]] = []
+        self.start(problem)
+        for t in range(1, self.n_iterations + 1):
+            policy = problem.solver.solve(self.candidate(t, problem))
+            mu = problem.solver.feature_expectations(policy)
+            current = self.update(t, policy, mu, problem)
+            row = {
+                "step": float(t),
+                "train/feature_gap": float((problem.mu_expert - current).norm()),
+                "train/iterate_gap": float((problem.mu_expert - mu).norm()),
+            }
+            run.policies.append(policy)
+            run.mus.append(mu)
+            run.gaps.append(row["train/feature_gap"])
+            history.append(row)
+            self.logger.scalars({k: v for k, v in row.items() if k != "step"}, t)
+        out = run.outcome = self.outcome(problem)
+        reward = problem.reward(out.theta)
+        if out.weights is not None and out.policies is not None:
+            policy = torch.einsum("n,nsa->sa", out.weights, out.policies)
+        else:
+            policy = problem.solver.solve(reward)  # the greedy policy of the reward's Q*
+        metrics = {
+            "feature_gap": run.gaps[-1],
+            "min_feature_gap": min(run.gaps),
+            "solver_calls": float(problem.solver.calls),
+        }
+        return FitResult(
+            score=None,
+            policy=policy,
+            reward=reward,
+            metrics=metrics,
+            history=history,
+            policy_suffix="_mixture" if out.weights is not None else "",
+        )
