@@ -366,6 +366,47 @@ def _write_json(path: Path, obj: Any) -> None:
     path.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def fit_problem(
+    cfg: TrainConfig,
+    problem: Problem,
+    logger: RunLogger | None = None,
+    evaluator: Evaluator | None = None,
+) -> tuple[Any, dict[str, Any]]:
+    """Train the learner ``cfg`` names on ``problem`` and score it: ``(FitResult, metrics)``.
+
+    ``T`` is the criterion of the policy (IL) or of the re-optimised reward (IRL, with
+    ``T_policy`` / ``T_mixture`` for the policies they also output); without a model, rollout
+    returns. The experiment runner calls this once per algorithm on one shared problem.
+    """
+    logger = logger or RunLogger(None)
+    trainer = make_trainer(cfg, problem, logger)
+    from trainers import Batch
+
+    batch = Batch(
+        problem.expert, problem.transitions, problem.n_actions, problem.gamma, problem.n_states
+    )
+    model = problem.mdp if (cfg.known_dynamics and problem.mdp is not None) else None
+    evaluator = evaluator or Evaluator(problem.mdp)
+    result = trainer.fit(batch, mdp=model, evaluate=evaluator.policy)
+    metrics = dict(result.metrics)
+    if result.reward is not None and problem.mdp is not None:
+        # IRL: the paper's T re-optimises the learned reward exactly with the true model
+        metrics["T"] = evaluator.reward(result.reward)
+        logger.scalar("eval/T", metrics["T"], trainer.log_offset + trainer.steps)
+    if problem.mdp is None and problem.env is not None and result.score is not None:
+        score = result.score
+
+        def act(obs: Any) -> int:
+            x = torch.as_tensor(np.asarray(obs)).reshape(1, -1)
+            x = x.reshape(1) if problem.n_states is not None else x.double()
+            with torch.no_grad():
+                return int(score(x).argmax(-1))
+
+        returns = rollout_returns(problem.env, act, cfg.eval_episodes, cfg.seed)
+        metrics.update(return_mean=float(returns.mean()), return_std=float(returns.std()))
+    return result, metrics
+
+
 def run(cfg: TrainConfig) -> dict[str, Any]:
     """Train, evaluate and write the run directory; returns the metrics."""
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
@@ -378,31 +419,7 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
     try:
         problem = make_problem(cfg)
         logger = RunLogger(cfg.logdir or tmp)
-        trainer = make_trainer(cfg, problem, logger)
-        from trainers import Batch
-
-        batch = Batch(
-            problem.expert, problem.transitions, problem.n_actions, problem.gamma, problem.n_states
-        )
-        model = problem.mdp if (cfg.known_dynamics and problem.mdp is not None) else None
-        evaluator = Evaluator(problem.mdp)
-        result = trainer.fit(batch, mdp=model, evaluate=evaluator.policy)
-        metrics = dict(result.metrics)
-        if result.reward is not None and problem.mdp is not None:
-            # IRL: the paper's T re-optimises the learned reward exactly with the true model
-            metrics["T"] = evaluator.reward(result.reward)
-            logger.scalar("eval/T", metrics["T"], trainer.log_offset + trainer.steps)
-        if problem.mdp is None and problem.env is not None and result.score is not None:
-            score = result.score
-
-            def act(obs: Any) -> int:
-                x = torch.as_tensor(np.asarray(obs)).reshape(1, -1)
-                x = x.reshape(1) if problem.n_states is not None else x.double()
-                with torch.no_grad():
-                    return int(score(x).argmax(-1))
-
-            returns = rollout_returns(problem.env, act, cfg.eval_episodes, cfg.seed)
-            metrics.update(return_mean=float(returns.mean()), return_std=float(returns.std()))
+        result, metrics = fit_problem(cfg, problem, logger)
         _write_json(tmp / "config.json", dataclasses.asdict(cfg))
         _write_json(tmp / "metrics.json", metrics)
         if result.policy is not None:

@@ -1,0 +1,107 @@
+"""``python -m lfd_torch.experiments``: reproduce the paper's Figures 6-10 (SPEC section 8).
+
+    python -m lfd_torch.experiments --preset quick --figure all --out runs/bridging-quick
+    python -m lfd_torch.experiments --preset paper --figure 7 --workers 2
+
+Every preset value can be overridden by a flag. Results go to ``OUT/results.jsonl`` (resumable:
+rerun the same command after a kill), then ``summary.csv``, ``fig{N}.png`` and ``claims.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from lfd_torch.experiments.figures import ALGORITHMS, PRESETS, Sweep
+from lfd_torch.experiments.runner import SweepMismatch, run_sweep
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(x) for x in text.split(",") if x.strip())
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m lfd_torch.experiments",
+        description="Reproduce the experiment of Piot, Geist & Pietquin (TNNLS 2017), Section V.",
+    )
+    p.add_argument("--figure", default="all", help="6, 7, 8, 9, 10, a comma list, or all")
+    p.add_argument("--preset", default="quick", choices=sorted(PRESETS))
+    p.add_argument("--algorithms", default=None, help=f"comma list from {','.join(ALGORITHMS)}")
+    p.add_argument("--h-grid", default=None, help="H_E values, e.g. 5,10,20,50,100,200")
+    for name in (
+        "n_garnets",
+        "n_datasets",
+        "l_e",
+        "l_ne",
+        "h_ne",
+        "steps",
+        "boost_steps",
+        "solver_iterations",
+        "seed",
+    ):
+        p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
+    p.add_argument("--gamma", type=float, default=None)
+    p.add_argument("--out", default=None, help="results directory (default runs/bridging-PRESET)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: the cores)")
+    p.add_argument("--backend", default="local", choices=("local", "ray"))
+    p.add_argument("--address", default=None, help="Ray cluster address (with --backend ray)")
+    p.add_argument("--force", action="store_true", help="discard results of a different sweep")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-report", action="store_true", help="skip summary, figures and claims")
+    return p
+
+
+def sweep_from_args(args: argparse.Namespace) -> Sweep:
+    values = dict(PRESETS[args.preset])
+    if args.figure != "all":
+        values["figures"] = _ints(args.figure)
+    if args.algorithms:
+        values["algorithms"] = tuple(a.strip() for a in args.algorithms.split(",") if a.strip())
+    if args.h_grid:
+        values["h_grid"] = _ints(args.h_grid)
+    for f in dataclasses.fields(Sweep):
+        if getattr(args, f.name, None) is not None and f.name not in ("figures", "algorithms"):
+            values[f.name] = getattr(args, f.name)
+    return Sweep(**values).validate()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        sweep = sweep_from_args(args)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    out = Path(args.out or f"runs/bridging-{args.preset}")
+    start = time.perf_counter()
+    try:
+        store = run_sweep(
+            sweep,
+            out,
+            workers=args.workers,
+            backend=args.backend,
+            address=args.address,
+            force=args.force,
+            progress=False if args.no_progress else None,
+        )
+    except SweepMismatch as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    wall = time.perf_counter() - start
+    if not args.no_report:
+        from lfd_torch.experiments.aggregate import write_all
+
+        write_all(store.path, out)
+    n_records = sum(1 for line in store.path.open() if line.strip())
+    figs = ",".join(str(f) for f in sweep.figures)
+    print(f"figures {figs}: {n_records} records in {store.path} | {wall:.1f}s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

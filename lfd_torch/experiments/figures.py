@@ -1,0 +1,124 @@
+"""The paper's experiment (Section V; SPEC section 8): figures, settings, algorithms, presets."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+__all__ = ["FigureSpec", "FIGURES", "ALGORITHMS", "Sweep", "PRESETS", "algorithm_overrides"]
+
+
+@dataclass(frozen=True)
+class FigureSpec:
+    """One figure of the paper: a setting (dynamics known or not, basis) and a Garnet size."""
+
+    number: int
+    setting: int
+    d: int
+    known_dynamics: bool
+    basis: str  # "tabular" | "rbf"
+
+
+FIGURES: dict[int, FigureSpec] = {
+    6: FigureSpec(6, 1, 3, True, "tabular"),
+    7: FigureSpec(7, 1, 2, True, "tabular"),
+    8: FigureSpec(8, 2, 2, False, "tabular"),
+    9: FigureSpec(9, 3, 2, True, "rbf"),
+    10: FigureSpec(10, 4, 2, False, "rbf"),
+}
+
+# SPEC section 8 decision: RCAL = boosted RCAL (the first step of the paper's nonparametric CSI),
+# CSI reuses it with J* (known dynamics) or a regression tree (unknown); RCAL-linear is the extra
+# line over the setting's basis. Classif, SCIRL, Proj, MWAL, MMP use the setting's basis; Tree the
+# coordinates.
+ALGORITHMS: tuple[str, ...] = (
+    "Classif",
+    "Tree",
+    "RCAL",
+    "RCAL-linear",
+    "CSI",
+    "SCIRL",
+    "Proj",
+    "MWAL",
+    "MMP",
+)
+
+
+def algorithm_overrides(name: str, fig: FigureSpec) -> dict[str, Any]:
+    """The ``TrainConfig`` fields that make ``name`` in figure ``fig``."""
+    basis = {"features": fig.basis, "known_dynamics": fig.known_dynamics}
+    table: dict[str, dict[str, Any]] = {
+        "Classif": {"algo": "classif", "score": "linear"},
+        "Tree": {"algo": "tree"},
+        "RCAL": {"algo": "rcal", "score": "boosted"},
+        "RCAL-linear": {"algo": "rcal", "score": "linear"},
+        "CSI": {
+            "algo": "csi",
+            "csi_score": "rcal",
+            "score": "boosted",
+            "csi_head": "exact" if fig.known_dynamics else "tree",
+        },
+        "SCIRL": {"algo": "scirl"},
+        "Proj": {"algo": "proj"},
+        "MWAL": {"algo": "mwal"},
+        "MMP": {"algo": "mmp"},
+    }
+    if name not in table:
+        raise ValueError(f"unknown algorithm {name!r}; choose from {', '.join(ALGORITHMS)}")
+    return {**basis, **table[name]}
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """Everything a sweep's numbers depend on (its hash names the results)."""
+
+    figures: tuple[int, ...] = (6, 7, 8, 9, 10)
+    algorithms: tuple[str, ...] = ALGORITHMS
+    h_grid: tuple[int, ...] = (5, 10, 20, 50, 100, 200)
+    n_garnets: int = 100
+    n_datasets: int = 10
+    l_e: int = 5
+    l_ne: int = 200
+    h_ne: int = 5
+    gamma: float = 0.9
+    steps: int = 300  # optimisation steps of the gradient learners
+    boost_steps: int = 100  # boosting rounds of boosted RCAL (and CSI's step 1)
+    solver_iterations: int = 10  # MDP solves of Proj, MWAL, MMP
+    seed: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    def config_hash(self) -> str:
+        blob = json.dumps(self.to_json(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    def validate(self) -> Sweep:
+        bad = [f for f in self.figures if f not in FIGURES]
+        if bad:
+            raise ValueError(f"unknown figures {bad}; choose from {sorted(FIGURES)}")
+        for name in self.algorithms:
+            algorithm_overrides(name, FIGURES[7])
+        if min(self.n_garnets, self.n_datasets, self.l_e, self.l_ne, self.h_ne) < 1:
+            raise ValueError("n_garnets, n_datasets, L_E, L_NE and H_NE must be >= 1")
+        if not self.h_grid or min(self.h_grid) < 2:
+            raise ValueError("every H_E must be >= 2 (LSTD-mu pairs consecutive expert steps)")
+        return self
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # the paper's protocol: 100 Garnets x 10 data-set pairs per H_E value
+    "paper": {},
+    # a first look in minutes: a few Garnets and data sets, a short grid
+    "quick": {
+        "n_garnets": 2,
+        "n_datasets": 2,
+        "h_grid": (5, 20, 50),
+        "steps": 100,
+        "boost_steps": 30,
+    },
+}

@@ -1,0 +1,315 @@
+"""Run a sweep: units of work, local process pool or Ray, results that survive a kill.
+
+One unit is (figure, Garnet p, data set q): it builds and solves Garnet p once, then for every
+H_E of the grid samples (D_E, D_NE) and runs every algorithm on them. Its records (one per
+algorithm x H_E) are appended to ``results.jsonl`` in a single write when the unit ends, so a
+killed sweep loses at most the units in flight; a rerun with the same arguments skips the units
+already there (and drops a unit whose records a kill cut short).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+import time
+import zlib
+from collections.abc import Callable, Iterable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lfd_torch.experiments.figures import FIGURES, Sweep, algorithm_overrides
+
+__all__ = ["Unit", "units_of", "run_unit", "ResultStore", "run_sweep", "SweepMismatch"]
+
+RESULTS = "results.jsonl"
+SWEEP_FILE = "sweep.json"
+
+
+@dataclass(frozen=True, order=True)
+class Unit:
+    figure: int
+    garnet: int
+    dataset: int
+
+    @property
+    def key(self) -> tuple[int, int, int]:
+        return (self.figure, self.garnet, self.dataset)
+
+
+def units_of(sweep: Sweep) -> list[Unit]:
+    return [
+        Unit(f, p, q)
+        for f in sweep.figures
+        for p in range(sweep.n_garnets)
+        for q in range(sweep.n_datasets)
+    ]
+
+
+def data_seed(sweep: Sweep, unit: Unit, h_e: int) -> int:
+    """A stable seed per (figure, Garnet, data set, H_E): the same data whatever runs it."""
+    blob = f"{sweep.seed}/{unit.figure}/{unit.garnet}/{unit.dataset}/{h_e}".encode()
+    return zlib.crc32(blob)
+
+
+def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> list[dict[str, Any]]:
+    """Every algorithm and H_E of ``sweep`` on Garnet ``unit.garnet``, data set ``unit.dataset``."""
+    import torch
+
+    from envs import make_garnet
+    from lfd_torch.data import sample_mdp, uniform_policy
+    from lfd_torch.train import Evaluator, Problem, TrainConfig, fit_problem
+
+    torch.set_num_threads(threads)
+    fig = FIGURES[unit.figure]
+    # the Garnet depends on (figure's d, p) only: figures 7-10 share their d=2 Garnets
+    garnet = make_garnet(fig.d, gamma=sweep.gamma, seed=unit.garnet)
+    evaluator = Evaluator(garnet.mdp)
+    uniform = uniform_policy(garnet.n_states, garnet.n_actions)
+    records: list[dict[str, Any]] = []
+    for h_e in sweep.h_grid:
+        seed = data_seed(sweep, unit, h_e)
+        rng = np.random.default_rng(seed)
+        d_e = sample_mdp(
+            garnet.mdp, garnet.expert_policy, n_trajectories=sweep.l_e, horizon=h_e, rng=rng
+        )
+        d_ne = sample_mdp(
+            garnet.mdp, uniform, n_trajectories=sweep.l_ne, horizon=sweep.h_ne, rng=rng
+        )
+        problem = Problem(
+            expert=d_e,
+            transitions=d_e + d_ne,
+            n_actions=garnet.n_actions,
+            gamma=sweep.gamma,
+            n_states=garnet.n_states,
+            mdp=garnet.mdp,
+            coords=garnet.coords,
+        )
+        for name in sweep.algorithms:
+            overrides = algorithm_overrides(name, fig)
+            boosted = overrides.get("score") == "boosted"
+            cfg = TrainConfig(
+                n_dims=fig.d,
+                garnet_seed=unit.garnet,
+                gamma=sweep.gamma,
+                seed=seed % 2**31,
+                steps=sweep.boost_steps if boosted else sweep.steps,
+                no_progress=True,
+                expert_trajectories=sweep.l_e,
+                expert_horizon=h_e,
+                nonexpert_trajectories=sweep.l_ne,
+                nonexpert_horizon=sweep.h_ne,
+                **_solver_fields(sweep),
+                **overrides,
+            )
+            _, m = fit_problem(cfg, problem, evaluator=evaluator)
+            records.append(
+                {
+                    "figure": unit.figure,
+                    "setting": fig.setting,
+                    "d": fig.d,
+                    "algo": name,
+                    "H_E": h_e,
+                    "garnet": unit.garnet,
+                    "dataset": unit.dataset,
+                    "T": m["T"],
+                    "T_policy": m.get("T_policy"),
+                    "T_mixture": m.get("T_mixture"),
+                    "seconds": m["seconds"],
+                    "seed": seed,
+                    "config_hash": config_hash,
+                }
+            )
+    return records
+
+
+def _solver_fields(sweep: Sweep) -> dict[str, Any]:
+    from lfd_torch.train import TrainConfig
+
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    return {"solver_iterations": sweep.solver_iterations} if "solver_iterations" in names else {}
+
+
+class SweepMismatch(Exception):
+    """The output directory holds a different sweep."""
+
+
+class ResultStore:
+    """``results.jsonl`` + ``sweep.json`` in one directory.
+
+    Appends are one ``os.write`` of whole lines on an ``O_APPEND`` file followed by ``fsync``;
+    on open, a truncated last line (a kill mid-write) and units with missing records are dropped
+    by an atomic rewrite, so every unit is either wholly there or absent.
+    """
+
+    def __init__(self, out: Path, sweep: Sweep, *, force: bool = False) -> None:
+        self.out, self.sweep, self.hash = out, sweep, sweep.config_hash()
+        out.mkdir(parents=True, exist_ok=True)
+        meta = out / SWEEP_FILE
+        if meta.exists():
+            old = json.loads(meta.read_text())
+            if old.get("hash") != self.hash:
+                if not force:
+                    raise SweepMismatch(
+                        f"{out} holds a different sweep (hash {old.get('hash')}, this one "
+                        f"{self.hash}); use another --out, the same arguments, or --force to "
+                        "start over"
+                    )
+                (out / RESULTS).unlink(missing_ok=True)
+        _atomic_write(meta, json.dumps({"hash": self.hash, "sweep": sweep.to_json()}, indent=2))
+        self.path = out / RESULTS
+        self.per_unit = len(sweep.h_grid) * len(sweep.algorithms)
+        self.done = self._recover()
+
+    def _recover(self) -> set[tuple[int, int, int]]:
+        if not self.path.exists():
+            return set()
+        text = self.path.read_text()
+        lines = text.split("\n")
+        records = []
+        for i, line in enumerate(lines):
+            if not line.strip():
+                continue
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                if i == len(lines) - 1:
+                    continue  # a kill cut the last write short
+                raise ValueError(f"{self.path}:{i + 1}: corrupt record") from None
+        counts: dict[tuple[int, int, int], int] = {}
+        for r in records:
+            k = (r["figure"], r["garnet"], r["dataset"])
+            counts[k] = counts.get(k, 0) + 1
+        done = {k for k, c in counts.items() if c == self.per_unit}
+        kept = [r for r in records if (r["figure"], r["garnet"], r["dataset"]) in done]
+        if len(kept) != len(records) or (text and not text.endswith("\n")):
+            _atomic_write(self.path, "".join(json.dumps(r) + "\n" for r in kept))
+        return done
+
+    def append(self, records: list[dict[str, Any]]) -> None:
+        blob = "".join(json.dumps(r) + "\n" for r in records).encode()
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, blob)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _progress(total: int, initial: int, enabled: bool) -> Any:
+    from tqdm.auto import tqdm
+
+    return tqdm(
+        total=total, initial=initial, desc="units", unit="unit", disable=not enabled, smoothing=0.1
+    )
+
+
+def run_sweep(
+    sweep: Sweep,
+    out: Path,
+    *,
+    workers: int | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    force: bool = False,
+    progress: bool | None = None,
+    on_unit: Callable[[Unit], None] | None = None,
+) -> ResultStore:
+    """Run every unit of ``sweep`` not yet in ``out/results.jsonl``."""
+    sweep.validate()
+    store = ResultStore(out, sweep, force=force)
+    todo = [u for u in units_of(sweep) if u.key not in store.done]
+    show = sys.stderr.isatty() if progress is None else progress
+    bar = _progress(len(units_of(sweep)), len(store.done), show)
+    workers = workers or os.cpu_count() or 1
+    start = time.perf_counter()
+    try:
+        if backend == "ray":
+            _run_ray(sweep, store, todo, address, bar, on_unit)
+        elif backend == "local":
+            _run_local(sweep, store, todo, workers, bar, on_unit)
+        else:
+            raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    finally:
+        bar.close()
+    store.seconds = time.perf_counter() - start  # type: ignore[attr-defined]
+    return store
+
+
+def _run_local(
+    sweep: Sweep,
+    store: ResultStore,
+    todo: Iterable[Unit],
+    workers: int,
+    bar: Any,
+    on_unit: Callable[[Unit], None] | None,
+) -> None:
+    todo = list(todo)
+    if workers == 1:
+        for unit in todo:
+            store.append(run_unit(sweep, unit, store.hash))
+            bar.update(1)
+            if on_unit:
+                on_unit(unit)
+        return
+    # spawn: workers start clean (no inherited OpenMP state); one torch thread each
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        pending: dict[Future, Unit] = {}
+        queue = iter(todo)
+        for unit in queue:
+            pending[pool.submit(run_unit, sweep, unit, store.hash)] = unit
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                unit = pending.pop(fut)
+                store.append(fut.result())
+                bar.update(1)
+                if on_unit:
+                    on_unit(unit)
+                nxt = next(queue, None)
+                if nxt is not None:
+                    pending[pool.submit(run_unit, sweep, nxt, store.hash)] = nxt
+
+
+def _run_ray(
+    sweep: Sweep,
+    store: ResultStore,
+    todo: Iterable[Unit],
+    address: str | None,
+    bar: Any,
+    on_unit: Callable[[Unit], None] | None,
+) -> None:
+    try:
+        import ray
+    except ImportError as err:
+        raise RuntimeError('the ray backend needs ray: pip install -e ".[ray]"') from err
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(num_cpus=1)(run_unit)
+    refs = {remote.remote(sweep, unit, store.hash): unit for unit in todo}
+    while refs:
+        ready, _ = ray.wait(list(refs), num_returns=1)
+        for ref in ready:
+            unit = refs.pop(ref)
+            store.append(ray.get(ref))
+            bar.update(1)
+            if on_unit:
+                on_unit(unit)
