@@ -16,7 +16,11 @@ TAGS: dict[str, str] = {
     "loss/constraint": "weighted sum of the reward constraints (RCAL: lambda * mean |J*Q|)",
     "train/expert_accuracy": "probability that the greedy policy picks the expert's action on D_E",
     "train/grad_norm": "norm of the (sub)gradient of the objective",
-    "eval/T": "the paper's criterion T of the current policy on the true model (lower is better)",
+    "train/feature_gap": "trajectory matching: ||mu_E - mu|| of the current output, per MDP solve",
+    "train/iterate_gap": "trajectory matching: ||mu_E - mu|| of the iteration's own policy",
+    "eval/T": "the paper's criterion T on the true model (IRL: of the re-optimised reward)",
+    "eval/T_policy": "CSI / SCIRL: T of the greedy policy of the score function",
+    "eval/T_mixture": "Proj / MWAL: T of the state-wise mixture policy",
 }
 
 

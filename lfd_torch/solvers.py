@@ -65,7 +65,9 @@ def mean_feature_expectation(policy: Tensor, mu_table: Tensor) -> Tensor:
     return torch.einsum("sa,sak->k", policy.to(torch.float64), mu_table) / mu_table.shape[0]
 
 
-def _reward_table(reward: RewardLike, n_states: int, n_actions: int, device: torch.device) -> Tensor:
+def _reward_table(
+    reward: RewardLike, n_states: int, n_actions: int, device: torch.device
+) -> Tensor:
     if isinstance(reward, Tensor):
         if reward.shape != (n_states, n_actions):
             raise ValueError(
@@ -104,7 +106,8 @@ class ExactSolver:
         self.calls = 0
 
     def q(self, reward: RewardLike) -> Tensor:
-        return solve(self.mdp, _reward_table(reward, *self._shape())).q
+        table = _reward_table(reward, self.n_states, self.n_actions, self.mdp.device)
+        return solve(self.mdp, table).q
 
     def solve(self, reward: RewardLike) -> Tensor:
         self.calls += 1
@@ -113,9 +116,6 @@ class ExactSolver:
     def feature_expectations(self, policy: Tensor) -> Tensor:
         mu = exact_feature_expectations(self.mdp, policy, self.xi_table)
         return mean_feature_expectation(policy, mu)
-
-    def _shape(self) -> tuple[int, int, torch.device]:
-        return self.n_states, self.n_actions, self.mdp.device
 
 
 class LSPISolver:

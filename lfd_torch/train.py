@@ -42,8 +42,8 @@ from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import LinearScore, MLPScore, ScoreFunction
 
 GARNET_ENV = "lfd/Garnet-v0"
-ALGOS = ("classif", "tree", "rcal", "csi", "scirl")
-IRL_ALGOS = ("csi", "scirl")
+ALGOS = ("classif", "tree", "rcal", "csi", "scirl", "proj", "mwal", "mmp")
+TRAJECTORY_MATCHING = ("proj", "mwal", "mmp")
 
 
 def _f(default: Any, help: str, **extra: Any) -> Any:
@@ -89,6 +89,8 @@ class TrainConfig:
         choices=("state", "state-action"),
     )
     boost_depth: int = _f(6, "max depth of each regression tree of boosted RCAL")
+    solver_iterations: int = _f(10, "MDP solves of Proj, MWAL and MMP (paper: 10)")
+    lspi_ridge: float = _f(1e-2, "ridge of LSPI, the solver of Proj/MWAL/MMP without the model")
     steps: int = _f(300, "optimisation steps")
     optimizer: str = _f("subgradient", "optimiser", choices=("subgradient", "adam"))
     lr: float | None = _f(None, "step scale (subgradient: 3) or learning rate (adam: 1e-2)")
@@ -293,6 +295,16 @@ def make_trainer(cfg: TrainConfig, problem: Problem, logger: RunLogger) -> Any:
             **common,
         )
 
+    if cfg.algo in TRAJECTORY_MATCHING:
+        cls = {"proj": T.ProjTrainer, "mwal": T.MWALTrainer, "mmp": T.MMPTrainer}[cfg.algo]
+        return cls(
+            features=make_features(cfg, problem),
+            n_iterations=cfg.solver_iterations,
+            reward_features=cfg.reward_features,
+            lspi_ridge=cfg.lspi_ridge,
+            **common,
+        )
+
     def score_learner(kind: str) -> Any:
         if cfg.score == "boosted":
             return T.BoostedRCALTrainer(
@@ -393,6 +405,17 @@ def fit_problem(
         # IRL: the paper's T re-optimises the learned reward exactly with the true model
         metrics["T"] = evaluator.reward(result.reward)
         logger.scalar("eval/T", metrics["T"], trainer.log_offset + trainer.steps)
+    outcome = getattr(getattr(trainer, "last_run", None), "outcome", None)
+    if outcome is not None and outcome.weights is not None and problem.mdp is not None:
+        # Proj / MWAL output a mixture: draw one iterate per episode with these weights. Its
+        # value is the weighted sum of the iterates' values, so T_mixture = sum_i w_i T(pi_i)
+        # (the expert is optimal: V_E >= V^pi_i everywhere). The state-wise average policy,
+        # a different (stationary) policy, is what policy.npy holds: T_mixture_stationary.
+        metrics["T_mixture_stationary"] = metrics.get("T_mixture")
+        metrics["T_mixture"] = sum(
+            float(w) * evaluator.policy(pi)["T"]
+            for w, pi in zip(outcome.weights, outcome.policies, strict=True)
+        )
     if problem.mdp is None and problem.env is not None and result.score is not None:
         score = result.score
 

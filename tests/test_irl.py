@@ -139,7 +139,9 @@ def test_csi_heuristic_adds_worse_samples_for_unseen_actions() -> None:
     s1, a1, r1 = csi_targets(score, batch, heuristic=True)
     n_extra = len(batch.expert) * 4
     assert len(r1) == len(r0) + n_extra
-    assert torch.equal(r1[len(r0) :], torch.full((n_extra,), r0.min().item() - 1).double())
+    expected = torch.full((n_extra,), r0.min().item() - 1.0, dtype=torch.float64)
+    assert torch.equal(r1[len(r0) :], expected)
+    assert torch.equal(s1[: len(s0)], s0) and torch.equal(a1[: len(a0)], a0)
 
 
 def test_nonparametric_csi_runs_without_the_model() -> None:

@@ -10,6 +10,9 @@ from trainers.constraints import (
     implied_reward,
 )
 from trainers.csi import CSITrainer, MLPHead, RegressionHead, RidgeHead, TreeHead
+from trainers.mmp import MMPTrainer
+from trainers.mwal import MWALTrainer
+from trainers.proj import ProjTrainer
 from trainers.rcal import BoostedRCALTrainer, RCALTrainer
 from trainers.scirl import SCIRLScore, SCIRLTrainer
 from trainers.tree import TreeScore, TreeTrainer
@@ -30,6 +33,9 @@ __all__ = [
     "MLPHead",
     "SCIRLTrainer",
     "SCIRLScore",
+    "ProjTrainer",
+    "MWALTrainer",
+    "MMPTrainer",
     "TreeTrainer",
     "TreeScore",
     "RewardConstraint",

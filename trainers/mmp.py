@@ -38,9 +38,13 @@ class MMPTrainer(TrajectoryMatchingTrainer):
     """Subgradient MMP over :class:`TrajectoryMatchingTrainer`.
 
     Args:
-        lam: the L2 regularisation ``lam`` of theta.
-        step: the step constant: ``alpha_t = step / sqrt(t)``.
+        lam: the L2 regularisation ``lam`` of theta (default 0.01).
+        step: the step constant: ``alpha_t = step / sqrt(t)`` (default 1).
         **kwargs: the :class:`TrajectoryMatchingTrainer` options.
+
+    Defaults: on 6 d=2 Garnets (seeds 100-105, known dynamics, LSTD-mu mu_E, 10 iterations) the
+    mean T over H_E in {5, 20, 100, 200} was flat within 0.02 for ``step`` in [1, 3] and ``lam``
+    in [0, 0.01]; ``step`` 0.1 or 10, or ``lam`` 1, were clearly worse.
     """
 
     name = "mmp"

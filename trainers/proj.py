@@ -35,7 +35,8 @@ class ProjTrainer(TrajectoryMatchingTrainer):
         s, a, _ = problem.xi_table.shape
         pi0 = uniform_policy(s, a, device=problem.xi_table.device)
         self.mu_bar = problem.solver.feature_expectations(pi0)
-        self.policies, self.lam = [pi0], torch.ones(1, dtype=torch.float64)
+        self.policies, self.mus = [pi0], [self.mu_bar]
+        self.lam = torch.ones(1, dtype=torch.float64, device=self.mu_bar.device)
         self.best: tuple[float, Tensor, Tensor] | None = None  # (gap, w, lambda)
 
     def candidate(self, t: int, problem: Problem) -> Tensor:
@@ -46,10 +47,12 @@ class ProjTrainer(TrajectoryMatchingTrainer):
         # step 6: alpha = (mu - mu_bar)^T (mu_E - mu_bar) / ||mu - mu_bar||^2, in [0, 1]
         d = mu - self.mu_bar
         dd = float(d @ d)
-        alpha = min(max(float(d @ (problem.mu_expert - self.mu_bar)) / dd, 0.0), 1.0) if dd else 0
+        alpha = float(d @ (problem.mu_expert - self.mu_bar)) / dd if dd > 0 else 0.0
+        alpha = min(max(alpha, 0.0), 1.0)  # on the segment: lambda stays a mixture
         self.mu_bar = self.mu_bar + alpha * d
-        self.lam = torch.cat([(1 - alpha) * self.lam, torch.tensor([alpha], dtype=torch.float64)])
+        self.lam = torch.cat([(1 - alpha) * self.lam, self.lam.new_tensor([alpha])])
         self.policies.append(policy)
+        self.mus.append(mu)
         gap = float((problem.mu_expert - self.mu_bar).norm())
         if self.best is None or gap < self.best[0] * (1 - 1e-12):  # ties keep the earlier
             self.best = (gap, self.w, self.lam)

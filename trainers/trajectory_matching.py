@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from lfd_torch.batch_rl import RewardFeatures, lstd_mu, monte_carlo_mu
 from lfd_torch.data import Transitions
@@ -147,7 +147,6 @@ class TrajectoryMatchingTrainer(Trainer):
     """
 
     name = "trajectory-matching"
-    mixture = False  # Proj and MWAL output a mixture of policies
 
     def __init__(
         self,
@@ -233,14 +232,15 @@ class TrajectoryMatchingTrainer(Trainer):
         if self.expert_mu == "oracle":
             if mdp is None or self.expert_policy is None:
                 raise ValueError("expert_mu='oracle' needs the model: fit(batch, mdp=...)")
-            mu_e = ExactSolver(mdp, xi_table).feature_expectations(self.expert_policy)
+            pi_e = self.expert_policy.to(mdp.device)
+            mu_e = ExactSolver(mdp, xi_table).feature_expectations(pi_e)
         else:
             mu_e = expert_feature_expectations(
                 batch.expert, phi, xi, batch.gamma, method=self.expert_mu, ridge=self.mu_ridge
             )
         return Problem(solver, xi_table, mu_e, batch)
 
-    def finish(self, score: None, batch: Batch, mdp: TabularMDP | None) -> FitResult:
+    def finish(self, score: nn.Module | None, batch: Batch, mdp: TabularMDP | None) -> FitResult:
         problem = self.problem(batch, mdp)
         run = self.last_run = TrajectoryMatchingRun(problem.mu_expert)
         history: list[dict[str, float]] = []

@@ -65,7 +65,11 @@ def sweep_from_args(args: argparse.Namespace) -> Sweep:
     if args.h_grid:
         values["h_grid"] = _ints(args.h_grid)
     for f in dataclasses.fields(Sweep):
-        if getattr(args, f.name, None) is not None and f.name not in ("figures", "algorithms"):
+        if getattr(args, f.name, None) is not None and f.name not in (
+            "figures",
+            "algorithms",
+            "h_grid",
+        ):
             values[f.name] = getattr(args, f.name)
     return Sweep(**values).validate()
 

@@ -1,0 +1,790 @@
+"""From ``results.jsonl`` to the paper's tables, figures and claims (Section V, SPEC section 8).
+
+``load_records`` reads the runner's JSON lines; ``summarize`` reduces them to one row per
+(figure, algorithm, H_E) with the paper's statistics (SPEC section 6: the mean of ``T^{p,q}`` over
+all (p, q) and ``std_A``, the mean over Garnets of the std over data sets) plus a Garnet bootstrap
+interval; ``plot_figure`` draws a figure's two panels (performance, standard deviation);
+``check_claims`` tests the five claims of SPEC section 8 against the rows.
+
+The verdicts in ``claims.md`` are computed by ``check_claims`` from the records with the explicit
+rules and module-level thresholds documented there; they are never edited by hand: rerun
+``write_all`` instead.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+import warnings
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lfd_torch.evaluation import per_garnet_stats
+from lfd_torch.experiments.figures import ALGORITHMS, FIGURES
+
+__all__ = [
+    "SUMMARY_COLUMNS",
+    "BOOTSTRAP_SAMPLES",
+    "MATCH_TOL",
+    "UNCHANGED_TOL",
+    "SCIRL_STAYS_GOOD_RATIO",
+    "load_records",
+    "summarize",
+    "write_summary_csv",
+    "plot_figure",
+    "check_claims",
+    "write_claims_md",
+    "write_all",
+]
+
+PathLike = str | os.PathLike[str]
+
+REQUIRED_KEYS = ("figure", "algo", "H_E", "garnet", "dataset", "T")
+SUMMARY_COLUMNS: tuple[str, ...] = (
+    "figure",
+    "setting",
+    "d",
+    "algo",
+    "H_E",
+    "n_garnets",
+    "n_datasets",
+    "n_runs",
+    "n_nonfinite",
+    "mean_T",
+    "std_A",
+    "ci_low",
+    "ci_high",
+    "mean_seconds",
+    "mean_T_policy",
+    "mean_T_mixture",
+)
+
+BOOTSTRAP_SAMPLES = 2000
+"""Resamples of the Garnets behind ``ci_low`` / ``ci_high``."""
+CI_LEVEL = 0.95
+
+MATCH_TOL = 0.20
+""""RCAL matches / equals CSI": ``|T_RCAL - T_CSI| <= MATCH_TOL * T_CSI`` (claims 1, 3)."""
+UNCHANGED_TOL = 0.20
+""""Tree and Classif unchanged" from Fig. 7 to Fig. 8: ``|T_8 - T_7| <= UNCHANGED_TOL * T_7``."""
+SCIRL_STAYS_GOOD_RATIO = 1.5
+""""SCIRL stays good" in Fig. 8: ``T_8 <= SCIRL_STAYS_GOOD_RATIO * T_7``."""
+
+IRL_SCORE = ("CSI", "SCIRL")  # the score-based IRL algorithms of the paper
+MATCHING = ("Proj", "MWAL", "MMP")  # the trajectory-matching family
+IRL_ALL = IRL_SCORE + MATCHING
+
+_MARKERS = ("o", "s", "^", "v", "D", "P", "X", "*", "h", "<", ">")
+
+
+# ----------------------------------------------------------------------------------------- input
+
+
+def load_records(path: PathLike) -> list[dict[str, Any]]:
+    """The records of a ``results.jsonl`` file, one JSON object a line, in file order.
+
+    Blank lines are skipped. A last line that does not parse is a write cut short by a kill and is
+    ignored (with a warning); any other corrupt line, a line that is not a JSON object, or one
+    lacking a key of ``REQUIRED_KEYS`` raises ``ValueError`` naming its line number.
+    """
+    path = Path(path)
+    lines = path.read_text().split("\n")
+    last = max((i for i, line in enumerate(lines) if line.strip()), default=-1)
+    records: list[dict[str, Any]] = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError as err:
+            if i == last:
+                warnings.warn(
+                    f"{path}:{i + 1}: ignoring a truncated last line (a killed writer)",
+                    stacklevel=2,
+                )
+                continue
+            raise ValueError(
+                f"{path}:{i + 1}: corrupt record ({err.msg}); fix or delete that line"
+            ) from None
+        if not isinstance(rec, dict):
+            raise ValueError(f"{path}:{i + 1}: expected a JSON object, got {type(rec).__name__}")
+        missing = [k for k in REQUIRED_KEYS if k not in rec]
+        if missing:
+            raise ValueError(f"{path}:{i + 1}: record lacks {', '.join(missing)}")
+        records.append(rec)
+    return records
+
+
+# ----------------------------------------------------------------------------------- statistics
+
+
+def _finite(x: Any) -> float | None:
+    """``x`` as a float, or None when absent, null, NaN or infinite."""
+    if x is None:
+        return None
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _mean(values: Iterable[Any]) -> float | None:
+    vals = [v for v in (_finite(x) for x in values) if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def _algo_order(name: str) -> tuple[int, str]:
+    return (ALGORITHMS.index(name), "") if name in ALGORITHMS else (len(ALGORITHMS), name)
+
+
+def _single(values: set[Any], default: Any, what: str) -> Any:
+    values.discard(None)
+    if len(values) == 1:
+        return next(iter(values))
+    if len(values) > 1:
+        warnings.warn(
+            f"records disagree on {what}: {sorted(values)}; using {default}", stacklevel=3
+        )
+    return default
+
+
+def _bootstrap_ci(
+    sums: np.ndarray, counts: np.ndarray, rng: np.random.Generator
+) -> tuple[float, float]:
+    """Percentile interval of the pooled mean, resampling Garnets with replacement.
+
+    A resample of Garnets ``p_1..p_n`` has mean ``sum_i S_{p_i} / sum_i n_{p_i}`` (S: the sum of
+    a Garnet's T, n: its number of data sets), i.e. the mean of the per-Garnet means when every
+    Garnet has as many data sets, and the statistic ``mean_T`` itself on ragged data.
+    """
+    idx = rng.integers(0, len(sums), size=(BOOTSTRAP_SAMPLES, len(sums)))
+    stats = sums[idx].sum(axis=1) / counts[idx].sum(axis=1)
+    alpha = (1.0 - CI_LEVEL) / 2.0
+    low, high = np.quantile(stats, [alpha, 1.0 - alpha])
+    return float(low), float(high)
+
+
+def summarize(records: Sequence[dict[str, Any]], *, seed: int = 0) -> list[dict[str, Any]]:
+    """One row per (figure, algo, H_E) with the columns of ``SUMMARY_COLUMNS``.
+
+    - A record repeated for the same (figure, algo, H_E, garnet, dataset) counts once: the last
+      one wins (a resumed run that re-wrote a unit).
+    - Records whose ``T`` is null, NaN or infinite are left out of every statistic and counted in
+      ``n_nonfinite``; a group with no finite ``T`` keeps its row with empty statistics.
+    - Ragged data (Garnets with different numbers of data sets) is handled per Garnet, with no
+      padding: ``per_garnet_stats`` of each Garnet's row gives its mean and std (ddof=1, 0 for a
+      single data set); ``std_A`` is the mean of those stds over Garnets and ``mean_T`` the mean
+      over all (p, q) pooled. On rectangular data this is exactly ``per_garnet_stats(T[p, q])``.
+    - ``n_datasets`` is the largest number of data sets of one Garnet; ``n_runs`` the number of
+      finite records used.
+    - ``ci_low``/``ci_high``: a 95% percentile bootstrap of ``mean_T`` over Garnets (B =
+      ``BOOTSTRAP_SAMPLES``), with a fresh ``numpy.random.default_rng(seed)`` for every row, so a
+      row's interval depends on its own data and ``seed`` only, not on the other rows. It
+      collapses to a point when all Garnets have the same mean (or there is one Garnet).
+    - ``mean_seconds``, ``mean_T_policy``, ``mean_T_mixture``: means over the finite values
+      present, ``None`` (an empty CSV cell) when there are none.
+    """
+    groups: dict[tuple[int, str, int], dict[tuple[int, int], dict[str, Any]]] = {}
+    for i, rec in enumerate(records):
+        missing = [k for k in REQUIRED_KEYS if k not in rec]
+        if missing:
+            raise ValueError(f"record {i} lacks {', '.join(missing)}")
+        key = (int(rec["figure"]), str(rec["algo"]), int(rec["H_E"]))
+        groups.setdefault(key, {})[(int(rec["garnet"]), int(rec["dataset"]))] = rec
+
+    rows: list[dict[str, Any]] = []
+    for key in sorted(groups, key=lambda k: (k[0], _algo_order(k[1]), k[2])):
+        figure, algo, h_e = key
+        recs = list(groups[key].values())
+        spec = FIGURES.get(figure)
+        per_garnet: dict[int, list[float]] = {}
+        n_nonfinite = 0
+        for (garnet, _), rec in sorted(groups[key].items()):
+            t = _finite(rec["T"])
+            if t is None:
+                n_nonfinite += 1
+            else:
+                per_garnet.setdefault(garnet, []).append(t)
+        row: dict[str, Any] = {
+            "figure": figure,
+            "setting": _single(
+                {r.get("setting") for r in recs}, spec.setting if spec else None, "setting"
+            ),
+            "d": _single({r.get("d") for r in recs}, spec.d if spec else None, "d"),
+            "algo": algo,
+            "H_E": h_e,
+            "n_garnets": len(per_garnet),
+            "n_datasets": max((len(v) for v in per_garnet.values()), default=0),
+            "n_runs": sum(len(v) for v in per_garnet.values()),
+            "n_nonfinite": n_nonfinite,
+            "mean_T": None,
+            "std_A": None,
+            "ci_low": None,
+            "ci_high": None,
+        }
+        if per_garnet:
+            stats = [per_garnet_stats(np.asarray(v)[None, :]) for v in per_garnet.values()]
+            sums = np.array([sum(v) for v in per_garnet.values()])
+            counts = np.array([len(v) for v in per_garnet.values()], dtype=np.float64)
+            row["mean_T"] = float(sums.sum() / counts.sum())
+            row["std_A"] = float(np.mean([s for _, s in stats]))
+            row["ci_low"], row["ci_high"] = _bootstrap_ci(sums, counts, np.random.default_rng(seed))
+        row["mean_seconds"] = _mean(r.get("seconds") for r in recs)
+        row["mean_T_policy"] = _mean(r.get("T_policy") for r in recs)
+        row["mean_T_mixture"] = _mean(r.get("T_mixture") for r in recs)
+        rows.append(row)
+    return rows
+
+
+# --------------------------------------------------------------------------------------- output
+
+
+def _atomic_write_bytes(path: PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` through a temporary file in the same directory + ``os.replace``,
+    so a reader never sees a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def write_summary_csv(rows: Sequence[dict[str, Any]], path: PathLike) -> Path:
+    """``rows`` as CSV with the columns of ``SUMMARY_COLUMNS`` in that order (None: empty cell;
+    floats at full precision), written atomically."""
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(SUMMARY_COLUMNS)
+    for row in rows:
+        writer.writerow(["" if row.get(c) is None else row[c] for c in SUMMARY_COLUMNS])
+    return _atomic_write_bytes(path, buf.getvalue().encode())
+
+
+def _figure_title(rows: Sequence[dict[str, Any]], figure: int) -> str:
+    spec = FIGURES.get(figure)
+    setting = next((r["setting"] for r in rows if r.get("setting") is not None), None)
+    d = next((r["d"] for r in rows if r.get("d") is not None), None)
+    setting = spec.setting if setting is None and spec else setting
+    d = spec.d if d is None and spec else d
+    return f"Fig. {figure} (setting {setting}, d={d})"
+
+
+def plot_figure(rows: Sequence[dict[str, Any]], figure: int, path: PathLike) -> Path:
+    """Figure ``figure`` as the paper draws it: (a) mean T against H_E with its bootstrap band,
+    (b) std_A against H_E, one line per algorithm, log-scale H_E; a PNG written atomically.
+
+    Colours and markers follow the algorithm's place in ``ALGORITHMS``, so an algorithm looks the
+    same in every figure. Raises ``ValueError`` when ``rows`` holds nothing for ``figure``.
+    """
+    from matplotlib.figure import Figure  # no pyplot: no display, no global state
+
+    mine = [r for r in rows if r["figure"] == figure and r.get("mean_T") is not None]
+    if not mine:
+        have = sorted({r["figure"] for r in rows})
+        raise ValueError(f"no rows with a finite mean T for figure {figure}; rows hold {have}")
+    title = _figure_title(mine, figure)
+    fig = Figure(figsize=(11, 4), dpi=100, layout="constrained")
+    ax_t, ax_s = fig.subplots(1, 2)
+    colours = [f"C{i}" for i in range(10)]
+    algos = sorted({r["algo"] for r in mine}, key=_algo_order)
+    h_all = sorted({r["H_E"] for r in mine})
+    for algo in algos:
+        pts = sorted((r for r in mine if r["algo"] == algo), key=lambda r: r["H_E"])
+        k = _algo_order(algo)[0] if algo in ALGORITHMS else len(ALGORITHMS) + algos.index(algo)
+        style = {"color": colours[k % 10], "marker": _MARKERS[k % len(_MARKERS)], "ms": 5}
+        h = [r["H_E"] for r in pts]
+        ax_t.plot(h, [r["mean_T"] for r in pts], label=algo, **style)
+        ax_t.fill_between(
+            h,
+            [r["ci_low"] for r in pts],
+            [r["ci_high"] for r in pts],
+            color=style["color"],
+            alpha=0.12,
+            linewidth=0,
+        )
+        ax_s.plot(h, [r["std_A"] for r in pts], label=algo, **style)
+    for ax, panel, ylabel in (
+        (ax_t, "(a) performance", "T (normalized error)"),
+        (ax_s, "(b) standard deviation", "std_A"),
+    ):
+        ax.set_xscale("log")
+        ax.set_xticks(h_all, labels=[str(h) for h in h_all])
+        ax.set_xticks([], minor=True)
+        ax.set_xlabel("H_E (expert trajectory length)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"{title}: {panel}", fontsize=10)
+        ax.grid(True, alpha=0.3)
+        ax.set_ylim(bottom=0)
+    ax_s.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    return _atomic_write_bytes(path, buf.getvalue())
+
+
+# --------------------------------------------------------------------------------------- claims
+
+
+class _Rows:
+    """``mean_T`` / ``std_A`` / ``mean_seconds`` looked up by (figure, algo, H_E)."""
+
+    def __init__(self, rows: Sequence[dict[str, Any]]) -> None:
+        self.cells = {(r["figure"], r["algo"], r["H_E"]): r for r in rows}
+        self.figures = sorted({r["figure"] for r in rows})
+
+    def h_values(self, figure: int, algo: str, stat: str) -> set[int]:
+        return {
+            h
+            for (f, a, h), r in self.cells.items()
+            if f == figure and a == algo and _finite(r.get(stat)) is not None
+        }
+
+    def common_h(self, figure: int, algos: Sequence[str], stat: str) -> tuple[list[int], list[str]]:
+        """H_E values where every algorithm of ``algos`` has ``stat``, and what is missing."""
+        if figure not in self.figures:
+            return [], [f"fig {figure}"]
+        sets = {a: self.h_values(figure, a, stat) for a in algos}
+        missing = [f"fig {figure} {a}" for a, s in sets.items() if not s]
+        if missing:
+            return [], missing
+        common = sorted(set.intersection(*sets.values()))
+        return common, ([] if common else [f"fig {figure} common H_E of {', '.join(algos)}"])
+
+    def at(self, figure: int, algo: str, h: int, stat: str) -> float:
+        return float(self.cells[(figure, algo, h)][stat])
+
+    def avg(self, figure: int, algo: str, hs: Sequence[int], stat: str) -> float:
+        return float(np.mean([self.at(figure, algo, h, stat) for h in hs]))
+
+
+Part = dict[str, Any]
+
+
+def _part(name: str, holds: bool | None, numbers: str, missing: Sequence[str] = ()) -> Part:
+    return {"part": name, "holds": holds, "numbers": numbers, "missing": list(missing)}
+
+
+def _untested(name: str, missing: Sequence[str]) -> Part:
+    return _part(name, None, "", missing)
+
+
+def _fmt(values: dict[str, float], unit: str = "") -> str:
+    return ", ".join(f"{k} {v:.3g}{unit}" for k, v in values.items())
+
+
+def _hs(hs: Sequence[int]) -> str:
+    return f"H_E {hs[0]}" if len(hs) == 1 else f"avg over H_E {{{', '.join(map(str, hs))}}}"
+
+
+def _averages(
+    rs: _Rows, figure: int, algos: Sequence[str], stat: str = "mean_T"
+) -> tuple[dict[str, float] | None, list[int], list[str]]:
+    hs, missing = rs.common_h(figure, algos, stat)
+    if missing:
+        return None, [], missing
+    return {a: rs.avg(figure, a, hs, stat) for a in algos}, hs, []
+
+
+def _below(
+    rs: _Rows,
+    name: str,
+    figure: int,
+    low: Sequence[str],
+    high: Sequence[str],
+    stat: str = "mean_T",
+    unit: str = "",
+) -> Part:
+    """Every algorithm of ``low`` strictly below every one of ``high`` (max < min), ``stat``
+    averaged over the H_E values they share."""
+    vals, hs, missing = _averages(rs, figure, [*low, *high], stat)
+    if vals is None:
+        return _untested(name, missing)
+    lo, hi = {a: vals[a] for a in low}, {a: vals[a] for a in high}
+    holds = max(lo.values()) < min(hi.values())
+    return _part(
+        name, holds, f"fig {figure}, {stat}, {_hs(hs)}: {_fmt(lo, unit)} vs {_fmt(hi, unit)}"
+    )
+
+
+def _within(rs: _Rows, name: str, figure: int, algo: str, ref: str, tol: float) -> Part:
+    """``|T_algo - T_ref| <= tol * T_ref``, T averaged over the shared H_E values."""
+    vals, hs, missing = _averages(rs, figure, [algo, ref])
+    if vals is None:
+        return _untested(name, missing)
+    gap = abs(vals[algo] - vals[ref])
+    rel = gap / vals[ref] if vals[ref] > 0 else (0.0 if gap == 0 else math.inf)
+    return _part(
+        name,
+        rel <= tol,
+        f"fig {figure}, mean_T, {_hs(hs)}: {_fmt(vals)} "
+        f"(relative gap {rel:.0%}, tolerance {tol:.0%})",
+    )
+
+
+def _across(
+    rs: _Rows,
+    name: str,
+    algo: str,
+    fig_a: int,
+    fig_b: int,
+    test: Callable[[float, float], bool],
+    rule: str,
+) -> Part:
+    """``test(T in fig_a, T in fig_b)`` for one algorithm, T averaged over the H_E both share."""
+    hs_a, miss_a = rs.common_h(fig_a, [algo], "mean_T")
+    hs_b, miss_b = rs.common_h(fig_b, [algo], "mean_T")
+    if miss_a or miss_b:
+        return _untested(name, miss_a + miss_b)
+    hs = sorted(set(hs_a) & set(hs_b))
+    if not hs:
+        return _untested(name, [f"H_E shared by fig {fig_a} and fig {fig_b} for {algo}"])
+    t_a, t_b = rs.avg(fig_a, algo, hs, "mean_T"), rs.avg(fig_b, algo, hs, "mean_T")
+    return _part(
+        name,
+        bool(test(t_a, t_b)),
+        f"{algo} mean_T {_hs(hs)}: fig {fig_a} {t_a:.3g}, fig {fig_b} {t_b:.3g} ({rule})",
+    )
+
+
+def _all_of(name: str, parts: Sequence[Part]) -> Part:
+    """One part made of sub-parts that must all hold (untested if any is)."""
+    missing = [m for p in parts for m in p["missing"]]
+    if missing:
+        return _untested(name, missing)
+    return _part(name, all(p["holds"] for p in parts), "; ".join(p["numbers"] for p in parts))
+
+
+def _claim1_small_h(rs: _Rows, f: int) -> Part:
+    name = f"fig {f}: CSI and SCIRL below each of Proj, MWAL, MMP at the smallest H_E"
+    hs, missing = rs.common_h(f, IRL_ALL, "mean_T")
+    if missing:
+        return _untested(name, missing)
+    h = hs[0]
+    lo = {a: rs.at(f, a, h, "mean_T") for a in IRL_SCORE}
+    hi = {a: rs.at(f, a, h, "mean_T") for a in MATCHING}
+    return _part(
+        name,
+        max(lo.values()) < min(hi.values()),
+        f"fig {f}, mean_T at H_E {h}: {_fmt(lo)} vs {_fmt(hi)}",
+    )
+
+
+def _claim1_catch_up(rs: _Rows, f: int) -> Part:
+    name = f"fig {f}: MMP and MWAL catch up with the best of CSI/SCIRL as H_E grows"
+    algos = ("CSI", "SCIRL", "MMP", "MWAL")
+    hs, missing = rs.common_h(f, algos, "mean_T")
+    if not missing and len(hs) < 2:
+        missing = [f"fig {f} a second H_E shared by {', '.join(algos)}"]
+    if missing:
+        return _untested(name, missing)
+    h0, h1 = hs[0], hs[-1]
+
+    def gap(a: str, h: int) -> float:
+        return rs.at(f, a, h, "mean_T") - min(rs.at(f, b, h, "mean_T") for b in IRL_SCORE)
+
+    gaps = {a: (gap(a, h0), gap(a, h1)) for a in ("MMP", "MWAL")}
+    text = ", ".join(f"{a} {g0:.3g} -> {g1:.3g}" for a, (g0, g1) in gaps.items())
+    return _part(
+        name,
+        all(g1 < g0 for g0, g1 in gaps.values()),
+        f"fig {f}, T minus best of CSI/SCIRL, H_E {h0} -> {h1}: {text}",
+    )
+
+
+def _claim1(rs: _Rows) -> list[Part]:
+    parts: list[Part] = []
+    for f in (6, 7):
+        parts += [
+            _claim1_small_h(rs, f),
+            _claim1_catch_up(rs, f),
+            _below(
+                rs,
+                f"fig {f}: CSI and SCIRL below Classif and Tree on average",
+                f,
+                IRL_SCORE,
+                ("Classif", "Tree"),
+            ),
+            _within(
+                rs, f"fig {f}: RCAL within {MATCH_TOL:.0%} of CSI", f, "RCAL", "CSI", MATCH_TOL
+            ),
+            _below(
+                rs,
+                f"fig {f}: std_A of Classif, RCAL, SCIRL, Tree, CSI below MMP, MWAL, Proj",
+                f,
+                ("Classif", "RCAL", "SCIRL", "Tree", "CSI"),
+                ("MMP", "MWAL", "Proj"),
+                stat="std_A",
+            ),
+        ]
+    return parts
+
+
+def _claim2(rs: _Rows) -> list[Part]:
+    r = SCIRL_STAYS_GOOD_RATIO
+    return [
+        _across(
+            rs,
+            f"SCIRL in fig 8 within {r:g}x of fig 7",
+            "SCIRL",
+            7,
+            8,
+            lambda t7, t8: t8 <= r * t7,
+            f"needs fig 8 <= {r:g} x fig 7",
+        ),
+        _all_of(
+            "Proj, MWAL, MMP worse in fig 8 than in fig 7",
+            [
+                _across(rs, a, a, 7, 8, lambda t7, t8: t8 > t7, "needs fig 8 > fig 7")
+                for a in MATCHING
+            ],
+        ),
+        _across(
+            rs,
+            "CSI worse in fig 8 than in fig 7",
+            "CSI",
+            7,
+            8,
+            lambda t7, t8: t8 > t7,
+            "needs fig 8 > fig 7",
+        ),
+        _below(rs, "RCAL below Classif in fig 8", 8, ("RCAL",), ("Classif",)),
+        _all_of(
+            f"Tree and Classif within {UNCHANGED_TOL:.0%} of fig 7",
+            [
+                _across(
+                    rs,
+                    a,
+                    a,
+                    7,
+                    8,
+                    lambda t7, t8: abs(t8 - t7) <= UNCHANGED_TOL * t7,
+                    f"needs |fig 8 - fig 7| <= {UNCHANGED_TOL:.0%} of fig 7",
+                )
+                for a in ("Tree", "Classif")
+            ],
+        ),
+    ]
+
+
+def _claim3(rs: _Rows) -> list[Part]:
+    return [
+        _below(
+            rs,
+            "fig 9: CSI lowest mean T among CSI, SCIRL, Proj, MWAL, MMP",
+            9,
+            ("CSI",),
+            ("SCIRL", *MATCHING),
+        ),
+        _within(rs, f"fig 9: RCAL within {MATCH_TOL:.0%} of CSI", 9, "RCAL", "CSI", MATCH_TOL),
+    ]
+
+
+def _claim4(rs: _Rows) -> list[Part]:
+    name = "fig 10: no IRL algorithm below both Classif and RCAL on average"
+    vals, hs, missing = _averages(rs, 10, [*IRL_ALL, "Classif", "RCAL"])
+    if vals is None:
+        first = _untested(name, missing)
+    else:
+        bar = min(vals["Classif"], vals["RCAL"])
+        beats = [a for a in IRL_ALL if vals[a] < bar]
+        first = _part(
+            name,
+            not beats,
+            f"fig 10, mean_T, {_hs(hs)}: "
+            f"{_fmt({a: vals[a] for a in IRL_ALL})} vs "
+            f"{_fmt({a: vals[a] for a in ('Classif', 'RCAL')})}"
+            + (f"; below both: {', '.join(beats)}" if beats else ""),
+        )
+    return [first, _below(rs, "fig 10: CSI below Tree", 10, ("CSI",), ("Tree",))]
+
+
+def _claim5(rs: _Rows) -> list[Part]:
+    present = [f for f in sorted(FIGURES) if f in rs.figures] + [
+        f for f in rs.figures if f not in FIGURES
+    ]
+    if not present:
+        return [
+            _untested(
+                "every figure: SCIRL and CSI faster than Proj, MWAL, MMP",
+                [f"figs {', '.join(map(str, sorted(FIGURES)))}"],
+            )
+        ]
+    return [
+        _below(
+            rs,
+            f"fig {f}: SCIRL and CSI faster than Proj, MWAL, MMP",
+            f,
+            IRL_SCORE,
+            MATCHING,
+            stat="mean_seconds",
+            unit=" s",
+        )
+        for f in present
+    ]
+
+
+_CLAIMS: tuple[tuple[int, str, Callable[[_Rows], list[Part]]], ...] = (
+    (
+        1,
+        "Setting 1 (figs 6, 7): CSI and SCIRL beat Proj/MWAL/MMP at small H_E; MMP and MWAL "
+        "catch up as H_E grows; IRL beats IL except RCAL, which matches CSI; Classif, RCAL, "
+        "SCIRL, Tree, CSI have low std, MMP, MWAL, Proj do not",
+        _claim1,
+    ),
+    (
+        2,
+        "Setting 2 (fig 8 vs fig 7): SCIRL stays good; MMP, MWAL, Proj degrade; CSI suffers; "
+        "RCAL good; Tree and Classif unchanged",
+        _claim2,
+    ),
+    (3, "Setting 3 (fig 9): CSI best among IRL algorithms; RCAL equal to CSI", _claim3),
+    (4, "Setting 4 (fig 10): no IRL algorithm beats Classif and RCAL; CSI beats Tree", _claim4),
+    (5, "SCIRL and CSI cost less time than Proj, MWAL, MMP in every setting", _claim5),
+)
+
+
+def _verdict(parts: Sequence[Part]) -> str:
+    n = len(parts)
+    tested = [p for p in parts if p["holds"] is not None]
+    k = sum(bool(p["holds"]) for p in tested)
+    missing = list(dict.fromkeys(m for p in parts for m in p["missing"]))
+    note = f"not tested (missing: {', '.join(missing)})"
+    if not tested:
+        return note
+    if k == n:
+        return "supported"
+    head = "contradicted" if k == 0 else "partly supported"
+    head += f" ({k}/{n} parts)"
+    return head if len(tested) == n else f"{head}; {n - len(tested)}/{n} parts {note}"
+
+
+def _result(part: Part) -> str:
+    return {True: "holds", False: "fails", None: "not tested"}[part["holds"]]
+
+
+def _body(part: Part) -> str:
+    return part["numbers"] or f"missing: {', '.join(part['missing'])}"
+
+
+def _tagged(part: Part) -> str:
+    return f"[{part['id']} {_result(part)}] {_body(part)}"
+
+
+def check_claims(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The five claims of SPEC section 8, each tested by explicit rules on the summary rows.
+
+    Every comparison "on average" uses a row's ``mean_T`` (or ``std_A``, ``mean_seconds``)
+    averaged over the H_E values that all the algorithms compared share in that figure; "A below
+    B" for groups means every member of A strictly below every member of B (max A < min B).
+
+    Claim 1, setting 1, tested separately in fig 6 and fig 7 (5 parts each, 10 in all):
+      (a) at the smallest shared H_E, max(T_CSI, T_SCIRL) < min(T_Proj, T_MWAL, T_MMP);
+      (b) for each of MMP and MWAL, its gap T_X - min(T_CSI, T_SCIRL) is smaller at the largest
+          shared H_E than at the smallest (needs two H_E values);
+      (c) CSI and SCIRL below Classif and Tree on average;
+      (d) |T_RCAL - T_CSI| <= MATCH_TOL * T_CSI on average;
+      (e) std_A of Classif, RCAL, SCIRL, Tree, CSI below that of MMP, MWAL, Proj on average.
+    Claim 2, fig 8 against fig 7, each algorithm averaged over the H_E both figures share:
+      (a) T_SCIRL(8) <= SCIRL_STAYS_GOOD_RATIO * T_SCIRL(7);
+      (b) T_X(8) > T_X(7) for each of Proj, MWAL, MMP;
+      (c) T_CSI(8) > T_CSI(7);
+      (d) RCAL below Classif in fig 8;
+      (e) |T_X(8) - T_X(7)| <= UNCHANGED_TOL * T_X(7) for Tree and Classif.
+    Claim 3, fig 9: (a) CSI below each of SCIRL, Proj, MWAL, MMP; (b) RCAL within MATCH_TOL of
+      CSI as in 1(d).
+    Claim 4, fig 10: (a) no IRL algorithm (CSI, SCIRL, Proj, MWAL, MMP) below min(T_Classif,
+      T_RCAL); (b) CSI below Tree. ("CSI beats Classif once L_NE grows" needs an L_NE sweep,
+      which the records do not hold: not tested.)
+    Claim 5, one part per figure present (6-10): max(seconds of SCIRL, CSI) < min(seconds of
+      Proj, MWAL, MMP), mean_seconds averaged over H_E; not tested when no figure is present.
+
+    A part whose figure, algorithms or H_E values are absent is untested, listing what is
+    missing. Verdict of a claim with n parts, k of which hold: "supported" iff k = n;
+    "contradicted (0/n parts)" when none of the tested parts holds; "partly supported (k/n
+    parts)" otherwise; untested parts append "; j/n parts not tested (missing: ...)"; a claim
+    with no tested part is "not tested (missing: ...)".
+
+    Returns one dict per claim: ``id``, ``claim``, ``numbers`` (the parts' numbers, "; "-joined,
+    each tagged with its part id and holds / fails / not tested), ``verdict`` and ``parts``
+    (``id`` such as "1.3", ``part``: what it tests, ``holds``: True / False / None,
+    ``numbers``, ``missing``).
+    """
+    rs = _Rows(rows)
+    claims = []
+    for cid, text, rule in _CLAIMS:
+        parts = [{"id": f"{cid}.{j}", **p} for j, p in enumerate(rule(rs), 1)]
+        claims.append(
+            {
+                "id": cid,
+                "claim": text,
+                "numbers": "; ".join(_tagged(p) for p in parts),
+                "verdict": _verdict(parts),
+                "parts": parts,
+            }
+        )
+    return claims
+
+
+def _cell(text: str) -> str:
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
+def write_claims_md(claims: Sequence[dict[str, Any]], path: PathLike) -> Path:
+    """``claims`` as a markdown table (claim | numbers | verdict) then one table of parts,
+    written atomically."""
+    lines = [
+        "# The paper's claims (SPEC section 8) against these results",
+        "",
+        "Verdicts are computed by `lfd_torch.experiments.aggregate.check_claims` from the "
+        "records, with the rules and thresholds in its docstring; never edit them by hand "
+        "(rerun `write_all`).",
+        "",
+        "| claim | numbers | verdict |",
+        "| --- | --- | --- |",
+    ]
+    for c in claims:
+        numbers = "<br>".join(_cell(_tagged(p)) for p in c["parts"])
+        lines.append(f"| {c['id']}. {_cell(c['claim'])} | {numbers} | {_cell(c['verdict'])} |")
+    lines += [
+        "",
+        "## Parts",
+        "",
+        "| part | test | result | numbers |",
+        "| --- | --- | --- | --- |",
+    ]
+    for c in claims:
+        for p in c["parts"]:
+            lines.append(f"| {p['id']} | {_cell(p['part'])} | {_result(p)} | {_cell(_body(p))} |")
+    return _atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+
+
+def write_all(records_path: PathLike, out_dir: PathLike, *, seed: int = 0) -> dict[str, Path]:
+    """Load ``records_path``, write ``summary.csv``, ``fig{N}.png`` for every figure present and
+    ``claims.md`` into ``out_dir`` (created if needed). Returns their paths: keys ``summary``,
+    ``claims`` and ``fig{N}``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = summarize(load_records(records_path), seed=seed)
+    paths = {"summary": write_summary_csv(rows, out / "summary.csv")}
+    for f in sorted({r["figure"] for r in rows if r.get("mean_T") is not None}):
+        paths[f"fig{f}"] = plot_figure(rows, f, out / f"fig{f}.png")
+    paths["claims"] = write_claims_md(check_claims(rows), out / "claims.md")
+    return paths

@@ -1,0 +1,308 @@
+"""Aggregation of results.jsonl: hand-computed statistics, files, figures, claim verdicts."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from lfd_torch.evaluation import per_garnet_stats
+from lfd_torch.experiments import aggregate as A
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def record(algo: str, h_e: int, garnet: int, dataset: int, t: Any, **extra: Any) -> dict:
+    base = {
+        "figure": 7,
+        "setting": 1,
+        "d": 2,
+        "algo": algo,
+        "H_E": h_e,
+        "garnet": garnet,
+        "dataset": dataset,
+        "T": t,
+        "T_policy": None,
+        "T_mixture": None,
+        "seconds": 1.0,
+        "seed": 0,
+        "config_hash": "x",
+    }
+    return {**base, **extra}
+
+
+def grid(algo: str, t: list[list[float]], h_e: int = 5, **extra: Any) -> list[dict]:
+    """Records for T[p][q] (Garnet p, data set q; rows may differ in length)."""
+    return [
+        record(algo, h_e, p, q, v, **extra) for p, row in enumerate(t) for q, v in enumerate(row)
+    ]
+
+
+def only(rows: list[dict], **match: Any) -> dict:
+    hits = [r for r in rows if all(r[k] == v for k, v in match.items())]
+    assert len(hits) == 1, hits
+    return hits[0]
+
+
+# ----------------------------------------------------------------------------------- statistics
+
+
+def test_hand_computed_mean_and_std() -> None:
+    # Garnet 0: mean 0.2, std 0.1; Garnet 1: mean 0.6, std 0.2 -> mean_T 0.4, std_A 0.15
+    t = [[0.1, 0.2, 0.3], [0.4, 0.6, 0.8]]
+    recs = grid("CSI", t, seconds=2.0, T_policy=0.5) + grid("Classif", t, seconds=4.0)
+    rows = A.summarize(recs)
+    csi = only(rows, algo="CSI")
+    assert (csi["n_garnets"], csi["n_datasets"], csi["n_runs"]) == (2, 3, 6)
+    assert csi["mean_T"] == pytest.approx(0.4)
+    assert csi["std_A"] == pytest.approx(0.15)
+    assert (csi["mean_T"], csi["std_A"]) == pytest.approx(per_garnet_stats(np.array(t)))
+    assert csi["mean_seconds"] == pytest.approx(2.0)
+    assert csi["mean_T_policy"] == pytest.approx(0.5)
+    assert csi["mean_T_mixture"] is None
+    assert only(rows, algo="Classif")["mean_T_policy"] is None
+    assert (csi["figure"], csi["setting"], csi["d"], csi["H_E"]) == (7, 1, 2, 5)
+    # the paper's order of algorithms, not alphabetical
+    assert [r["algo"] for r in rows] == ["Classif", "CSI"]
+    # two Garnets: the bootstrap means are 0.2, 0.4 or 0.6
+    assert 0.2 - 1e-12 <= csi["ci_low"] <= csi["mean_T"] <= csi["ci_high"] <= 0.6 + 1e-12
+
+
+def test_matches_per_garnet_stats_on_rectangular_data() -> None:
+    t = np.random.default_rng(3).uniform(size=(7, 4))
+    row = A.summarize(grid("SCIRL", t.tolist()))[0]
+    assert (row["mean_T"], row["std_A"]) == pytest.approx(per_garnet_stats(t))
+
+
+def test_single_dataset_per_garnet_has_zero_std() -> None:
+    row = A.summarize(grid("Tree", [[0.1], [0.3]]))[0]
+    assert row["std_A"] == 0.0 and row["mean_T"] == pytest.approx(0.2)
+
+
+def test_ragged_garnets() -> None:
+    # Garnet 0: 3 data sets, std 0.1; Garnet 1: one data set, std 0 -> std_A 0.05
+    row = A.summarize(grid("MMP", [[0.1, 0.2, 0.3], [0.5]]))[0]
+    assert (row["n_garnets"], row["n_datasets"], row["n_runs"]) == (2, 3, 4)
+    assert row["mean_T"] == pytest.approx(1.1 / 4)  # pooled over all (p, q)
+    assert row["std_A"] == pytest.approx(0.05)
+    assert row["ci_low"] <= row["mean_T"] <= row["ci_high"]
+
+
+def test_bootstrap_deterministic_and_seeded() -> None:
+    t = np.random.default_rng(0).uniform(size=(20, 3)).tolist()
+    a = A.summarize(grid("Proj", t), seed=0)[0]
+    b = A.summarize(grid("Proj", t), seed=0)[0]
+    c = A.summarize(grid("Proj", t), seed=1)[0]
+    assert (a["ci_low"], a["ci_high"]) == (b["ci_low"], b["ci_high"])
+    assert (a["ci_low"], a["ci_high"]) != (c["ci_low"], c["ci_high"])
+    assert a["ci_low"] < a["mean_T"] < a["ci_high"]
+    # a row's interval does not depend on the other rows present
+    d = only(A.summarize(grid("Proj", t) + grid("MWAL", t)), algo="Proj")
+    assert (a["ci_low"], a["ci_high"]) == (d["ci_low"], d["ci_high"])
+
+
+def test_bootstrap_collapses_when_garnets_agree() -> None:
+    row = A.summarize(grid("MWAL", [[0.25, 0.75], [0.75, 0.25], [0.5, 0.5]]))[0]
+    assert row["ci_low"] == pytest.approx(0.5) and row["ci_high"] == pytest.approx(0.5)
+    assert row["std_A"] > 0
+
+
+def test_duplicates_last_wins_and_nonfinite_counted() -> None:
+    recs = grid("RCAL", [[0.1, 0.3]]) + [record("RCAL", 5, 0, 1, 0.5)]
+    recs += [record("RCAL", 5, 1, 0, None), record("RCAL", 5, 1, 1, float("nan"))]
+    row = A.summarize(recs)[0]
+    assert row["mean_T"] == pytest.approx(0.3)  # (0.1 + 0.5) / 2
+    assert (row["n_garnets"], row["n_runs"], row["n_nonfinite"]) == (1, 2, 2)
+    empty = A.summarize([record("RCAL", 5, 0, 0, None)])[0]
+    assert empty["mean_T"] is None and empty["n_nonfinite"] == 1
+
+
+# ---------------------------------------------------------------------------------------- files
+
+
+def write_lines(path: Path, lines: list[str], newline_at_end: bool = True) -> Path:
+    path.write_text("\n".join(lines) + ("\n" if newline_at_end else ""))
+    return path
+
+
+def test_load_records_ignores_truncated_last_line(tmp_path: Path) -> None:
+    good = [json.dumps(r) for r in grid("CSI", [[0.1, 0.2]])]
+    path = write_lines(tmp_path / "r.jsonl", [*good, good[0][:20]], newline_at_end=False)
+    with pytest.warns(UserWarning, match="truncated"):
+        recs = A.load_records(path)
+    assert len(recs) == 2 and recs[1]["dataset"] == 1
+    assert A.load_records(write_lines(tmp_path / "e.jsonl", [])) == []
+
+
+def test_load_records_corrupt_middle_line_names_it(tmp_path: Path) -> None:
+    good = [json.dumps(r) for r in grid("CSI", [[0.1, 0.2]])]
+    path = write_lines(tmp_path / "r.jsonl", [good[0], "", '{"figure": 7,', good[1]])
+    with pytest.raises(ValueError, match=r"r\.jsonl:3: corrupt"):
+        A.load_records(path)
+    path = write_lines(tmp_path / "k.jsonl", [good[0], json.dumps({"figure": 7})])
+    with pytest.raises(ValueError, match=r":2: record lacks algo"):
+        A.load_records(path)
+
+
+def test_summary_csv_columns(tmp_path: Path) -> None:
+    rows = A.summarize(grid("CSI", [[0.1, 0.2]]) + grid("Proj", [[0.3]], T_mixture=0.4))
+    path = A.write_summary_csv(rows, tmp_path / "out" / "summary.csv")
+    with path.open() as f:
+        reader = csv.DictReader(f)
+        assert tuple(reader.fieldnames or ()) == A.SUMMARY_COLUMNS
+        back = list(reader)
+    assert [r["algo"] for r in back] == ["CSI", "Proj"]
+    assert float(back[0]["mean_T"]) == pytest.approx(0.15)
+    assert back[0]["mean_T_mixture"] == "" and float(back[1]["mean_T_mixture"]) == 0.4
+    assert not list(path.parent.glob(".*.tmp"))  # no temporary file left behind
+
+
+def test_plot_figure_writes_png(tmp_path: Path) -> None:
+    recs = []
+    for h in (5, 10, 20, 50, 100, 200):
+        recs += grid("CSI", [[0.1 / h, 0.2 / h], [0.3 / h, 0.1 / h]], h_e=h)
+        recs += grid("MMP", [[0.5, 0.2], [0.4, 0.3]], h_e=h)
+    path = A.plot_figure(A.summarize(recs), 7, tmp_path / "fig7.png")
+    data = path.read_bytes()
+    assert data[:8] == PNG_SIGNATURE and len(data) > 1000
+    with pytest.raises(ValueError, match="figure 9"):
+        A.plot_figure(A.summarize(recs), 9, tmp_path / "fig9.png")
+
+
+def test_write_all(tmp_path: Path) -> None:
+    recs = grid("CSI", [[0.1, 0.2]]) + [
+        {**r, "figure": 9, "setting": 3} for r in grid("SCIRL", [[0.3]])
+    ]
+    src = write_lines(tmp_path / "results.jsonl", [json.dumps(r) for r in recs])
+    paths = A.write_all(src, tmp_path / "agg")
+    assert set(paths) == {"summary", "claims", "fig7", "fig9"}
+    assert all(p.exists() for p in paths.values())
+    assert paths["fig9"].read_bytes()[:8] == PNG_SIGNATURE
+    md = paths["claims"].read_text()
+    assert "| claim | numbers | verdict |" in md and "never edit" in md
+
+
+# --------------------------------------------------------------------------------------- claims
+
+H_GRID = (5, 50, 200)
+LOW_STD = ("Classif", "RCAL", "SCIRL", "Tree", "CSI")
+
+
+def rows_of(figure: int, t: dict[str, Any], seconds: dict[str, float] | None = None) -> list[dict]:
+    """Summary rows for one figure: ``t[algo]`` is a T per H_E (a list) or a constant."""
+    out = []
+    for algo, v in t.items():
+        for i, h in enumerate(H_GRID):
+            out.append(
+                {
+                    "figure": figure,
+                    "algo": algo,
+                    "H_E": h,
+                    "mean_T": v[i] if isinstance(v, list) else v,
+                    "std_A": 0.01 if algo in LOW_STD else 0.1,
+                    "mean_seconds": (seconds or {}).get(algo, 1.0),
+                }
+            )
+    return out
+
+
+SETTING_1 = {
+    "SCIRL": 0.05,
+    "CSI": 0.08,
+    "RCAL": 0.085,
+    "Classif": 0.3,
+    "Tree": 0.35,
+    "Proj": [0.5, 0.4, 0.3],
+    "MWAL": [0.4, 0.2, 0.1],
+    "MMP": [0.4, 0.2, 0.1],
+}
+SETTING_2 = {
+    **SETTING_1,
+    "SCIRL": 0.06,
+    "CSI": 0.2,
+    "RCAL": 0.1,
+    "Proj": [0.6, 0.5, 0.4],
+    "MWAL": [0.5, 0.3, 0.2],
+    "MMP": [0.5, 0.3, 0.2],
+}
+SETTING_3 = {"CSI": 0.1, "RCAL": 0.11, "SCIRL": 0.3, "Proj": 0.3, "MWAL": 0.3, "MMP": 0.3}
+SETTING_4 = {**{a: 0.15 for a in A.IRL_ALL}, "Classif": 0.1, "RCAL": 0.1, "Tree": 0.3}
+FAST = {"SCIRL": 1.0, "CSI": 2.0, "Proj": 10.0, "MWAL": 20.0, "MMP": 30.0}
+
+
+def paper_like(seconds: dict[str, float] = FAST) -> list[dict]:
+    return (
+        rows_of(6, SETTING_1, seconds)
+        + rows_of(7, SETTING_1, seconds)
+        + rows_of(8, SETTING_2, seconds)
+        + rows_of(9, SETTING_3, seconds)
+        + rows_of(10, SETTING_4, seconds)
+    )
+
+
+def verdicts(rows: list[dict]) -> dict[int, str]:
+    return {c["id"]: c["verdict"] for c in A.check_claims(rows)}
+
+
+def test_claims_supported_on_engineered_data() -> None:
+    claims = A.check_claims(paper_like())
+    assert [c["verdict"] for c in claims] == ["supported"] * 5, [c["numbers"] for c in claims]
+    assert [len(c["parts"]) for c in claims] == [10, 5, 2, 2, 5]
+    assert "SCIRL 1 s" in claims[4]["numbers"] and "MMP 30 s" in claims[4]["numbers"]
+
+
+def test_claim5_contradicted_and_partly() -> None:
+    slow = {**FAST, "SCIRL": 100.0}
+    assert verdicts(paper_like(slow))[5] == "contradicted (0/5 parts)"
+    rows = [r for r in paper_like() if r["figure"] != 8]
+    rows += rows_of(8, SETTING_2, slow)
+    assert verdicts(rows)[5] == "partly supported (4/5 parts)"
+    # claim 5 is over the figures present: fewer figures, still "supported"
+    assert verdicts(rows_of(7, SETTING_1, FAST))[5] == "supported"
+
+
+def test_claims_partly_and_contradicted_parts() -> None:
+    rows = [r for r in paper_like() if r["figure"] != 9]
+    rows += rows_of(9, {**SETTING_3, "SCIRL": 0.05})  # SCIRL beats CSI in fig 9
+    assert verdicts(rows)[3] == "partly supported (1/2 parts)"
+    rows = [r for r in paper_like() if r["figure"] != 10]
+    rows += rows_of(10, {**SETTING_4, "SCIRL": 0.05, "Tree": 0.1})
+    assert verdicts(rows)[4] == "contradicted (0/2 parts)"
+
+
+def test_claims_not_tested_when_figures_missing() -> None:
+    v = verdicts([])
+    assert all(s.startswith("not tested (missing: ") for s in v.values()), v
+    assert "fig 6" in v[1] and "fig 8" in v[2] and "fig 9" in v[3] and "fig 10" in v[4]
+    only7 = verdicts(rows_of(7, SETTING_1, FAST))
+    assert only7[1] == "partly supported (5/10 parts); 5/10 parts not tested (missing: fig 6)"
+    assert only7[2].startswith("not tested (missing: ") and "fig 8" in only7[2]
+    # an algorithm missing from a figure leaves the parts that need it untested
+    no_mmp = [r for r in paper_like() if not (r["figure"] == 9 and r["algo"] == "MMP")]
+    assert verdicts(no_mmp)[3] == (
+        "partly supported (1/2 parts); 1/2 parts not tested (missing: fig 9 MMP)"
+    )
+
+
+def test_claims_md_table(tmp_path: Path) -> None:
+    path = A.write_claims_md(A.check_claims(paper_like()), tmp_path / "claims.md")
+    lines = path.read_text().splitlines()
+    head = lines.index("| claim | numbers | verdict |")
+    table = lines[head + 2 : head + 7]
+    assert len(table) == 5 and all(line.endswith("| supported |") for line in table)
+    assert all(line.count(" | ") == 2 for line in table)  # no stray cell separators
+
+
+def test_claims_never_crash_on_partial_data(tmp_path: Path) -> None:
+    rows = paper_like()
+    rng = np.random.default_rng(0)
+    for keep in (0.05, 0.3, 0.7):
+        subset = [r for r in rows if rng.uniform() < keep]
+        subset += [{**rows[0], "H_E": 7, "mean_T": None, "std_A": None, "mean_seconds": None}]
+        claims = A.check_claims(subset)
+        assert len(claims) == 5 and all(c["verdict"] for c in claims)
+        A.write_claims_md(claims, tmp_path / "claims.md")

@@ -1,0 +1,163 @@
+"""The sweep runner: records, resumption after a kill, refusal of a different sweep, Ray."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from lfd_torch.experiments import Sweep, SweepMismatch, run_sweep
+from lfd_torch.experiments.__main__ import main
+
+TINY = Sweep(
+    figures=(7,),
+    algorithms=("Classif", "Tree", "SCIRL"),
+    h_grid=(5,),
+    n_garnets=2,
+    n_datasets=2,
+    steps=20,
+    boost_steps=5,
+)
+
+
+def records(path: Path) -> list[dict]:
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    for r in rows:
+        r.pop("seconds")  # wall time is the only field allowed to differ between runs
+    return sorted(rows, key=lambda r: (r["figure"], r["garnet"], r["dataset"], r["H_E"], r["algo"]))
+
+
+def test_records_one_per_algorithm_h_and_unit(tmp_path: Path) -> None:
+    store = run_sweep(TINY, tmp_path, workers=1, progress=False)
+    rows = records(store.path)
+    assert len(rows) == 2 * 2 * 1 * 3
+    assert {r["algo"] for r in rows} == {"Classif", "Tree", "SCIRL"}
+    assert all(0 <= r["T"] <= 1.5 and r["config_hash"] == TINY.config_hash() for r in rows)
+    assert all(r["T_policy"] is not None for r in rows if r["algo"] == "SCIRL")
+    # rerunning does nothing: every unit is done
+    again = run_sweep(TINY, tmp_path, workers=1, progress=False)
+    assert records(again.path) == rows
+
+
+def test_same_arguments_same_numbers_and_parallel_equals_serial(tmp_path: Path) -> None:
+    a = run_sweep(TINY, tmp_path / "a", workers=1, progress=False)
+    b = run_sweep(TINY, tmp_path / "b", workers=2, progress=False)
+    assert records(a.path) == records(b.path)
+
+
+def test_a_different_sweep_is_refused_unless_forced(tmp_path: Path) -> None:
+    run_sweep(TINY, tmp_path, workers=1, progress=False)
+    other = Sweep(
+        **{**TINY.to_json(), "figures": (7,), "h_grid": (10,), "algorithms": ("Classif",)}
+    )
+    with pytest.raises(SweepMismatch, match="different sweep"):
+        run_sweep(other, tmp_path, workers=1, progress=False)
+    store = run_sweep(other, tmp_path, workers=1, progress=False, force=True)
+    assert {r["H_E"] for r in records(store.path)} == {10}
+    assert (
+        main(
+            [
+                "--figure",
+                "7",
+                "--algorithms",
+                "Classif",
+                "--h-grid",
+                "5",
+                "--n-garnets",
+                "1",
+                "--n-datasets",
+                "1",
+                "--out",
+                str(tmp_path),
+                "--no-report",
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
+
+
+def test_a_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path: Path) -> None:
+    sweep = Sweep(
+        **{
+            **TINY.to_json(),
+            "n_garnets": 3,
+            "figures": (7,),
+            "h_grid": (5,),
+            "algorithms": ("Classif", "Tree", "SCIRL"),
+        }
+    )
+    out = tmp_path / "killed"
+    code = (
+        "import json; from pathlib import Path; from lfd_torch.experiments import Sweep, run_sweep;"
+        f"run_sweep(Sweep(**json.loads({json.dumps(sweep.to_json())!r})), Path({str(out)!r}),"
+        " workers=2, progress=False)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
+    results = out / "results.jsonl"
+    deadline = time.time() + 120
+    while time.time() < deadline:  # kill the whole pool once the first unit is in
+        if results.exists() and results.read_text().count("\n") >= 3:
+            break
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    partial = results.read_text().count("\n")
+    assert 3 <= partial < 3 * 6, "the kill must land mid-sweep"
+    resumed = run_sweep(sweep, out, workers=2, progress=False)
+    clean = run_sweep(sweep, tmp_path / "clean", workers=1, progress=False)
+    assert records(resumed.path) == records(clean.path)
+    assert len(records(resumed.path)) == 3 * 2 * 3
+
+
+def test_a_truncated_last_line_is_dropped_with_its_unit(tmp_path: Path) -> None:
+    store = run_sweep(TINY, tmp_path, workers=1, progress=False)
+    full = records(store.path)
+    text = store.path.read_text()
+    store.path.write_text(text[: len(text) - 40])  # a kill in the middle of the last write
+    again = run_sweep(TINY, tmp_path, workers=1, progress=False)
+    assert records(again.path) == full
+
+
+def test_ray_backend_gives_the_local_records(tmp_path: Path) -> None:
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[ray]')")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        remote = run_sweep(TINY, tmp_path / "ray", backend="ray", progress=False)
+    finally:
+        ray.shutdown()
+    local = run_sweep(TINY, tmp_path / "local", workers=1, progress=False)
+    assert records(remote.path) == records(local.path)
+
+
+def test_quick_preset_cli_end_to_end(tmp_path: Path) -> None:
+    rc = main(
+        [
+            "--preset",
+            "quick",
+            "--figure",
+            "7",
+            "--algorithms",
+            "Classif,Tree",
+            "--n-garnets",
+            "1",
+            "--n-datasets",
+            "2",
+            "--h-grid",
+            "5,10",
+            "--out",
+            str(tmp_path),
+            "--no-progress",
+            "--workers",
+            "1",
+            "--no-report",
+        ]
+    )
+    assert rc == 0
+    assert len(records(tmp_path / "results.jsonl")) == 1 * 2 * 2 * 2
