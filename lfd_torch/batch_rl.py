@@ -29,6 +29,7 @@ __all__ = [
     "lstd_mu",
     "monte_carlo_mu",
     "exact_feature_expectations",
+    "exact_feature_values",
     "LSPIResult",
     "lstdq",
     "lspi",
@@ -47,12 +48,27 @@ class LinearFeatureExpectations:
 
     def __call__(self, states: Tensor, actions: Tensor | None = None) -> Tensor:
         """``[N, k]`` for given actions, ``[N, A, k]`` for every action."""
+        if actions is None:
+            return self.phi.contract(states, self.omega)
         return self.phi(states, actions).to(self.omega.dtype) @ self.omega
 
 
-def _ridge_solve(a: Tensor, b: Tensor, ridge: float) -> Tensor:
-    eye = torch.eye(a.shape[0], dtype=a.dtype, device=a.device)
-    return torch.linalg.solve(a + ridge * eye, b)
+def _lstd_solve(f: Tensor, f_next: Tensor, gamma: float, y: Tensor, ridge: float) -> Tensor:
+    """``(F^T (F - gamma F') + ridge I)^{-1} F^T Y``, solved on the active features only.
+
+    A feature that is zero in every row of F and F' (a tabular state the data never visits) has
+    a zero row and column in A and a zero row in ``F^T Y``, so its solution row is exactly 0:
+    dropping it changes nothing and turns a 5,000-feature d=3 tabular system into one of the
+    size of the data.
+    """
+    active = torch.nonzero((f != 0).any(0) | (f_next != 0).any(0)).squeeze(-1)
+    fa, ga = f[:, active], f_next[:, active]
+    a_mat = fa.T @ (fa - gamma * ga)
+    eye = torch.eye(len(active), dtype=f.dtype, device=f.device)
+    sol = torch.linalg.solve(a_mat + ridge * eye, fa.T @ y)
+    out = torch.zeros((f.shape[1], *y.shape[1:]), dtype=f.dtype, device=f.device)
+    out[active] = sol
+    return out
 
 
 def lstd_mu(
@@ -85,11 +101,10 @@ def lstd_mu(
     else:
         s, a, s2 = data.states, data.actions, data.next_states
         probs = policy(s2).to(torch.float64)  # [N, A]
-        phi_next = (probs.unsqueeze(-1) * phi(s2).to(torch.float64)).sum(-2)
+        phi_next = phi.expected(s2, probs)
     f = phi(s, a).to(torch.float64)
-    a_mat = f.T @ (f - gamma * phi_next.to(torch.float64))
-    b_mat = f.T @ xi(s, a).to(torch.float64)
-    return LinearFeatureExpectations(_ridge_solve(a_mat, b_mat, ridge), phi)
+    omega = _lstd_solve(f, phi_next.to(torch.float64), gamma, xi(s, a).to(torch.float64), ridge)
+    return LinearFeatureExpectations(omega, phi)
 
 
 def monte_carlo_mu(data: Transitions, xi: RewardFeatures, gamma: float) -> Tensor:
@@ -116,35 +131,51 @@ def monte_carlo_mu(data: Transitions, xi: RewardFeatures, gamma: float) -> Tenso
     return result
 
 
-def exact_feature_expectations(mdp: TabularMDP, policy: Tensor, xi_table: Tensor) -> Tensor:
-    """Exact ``mu^pi(s, a) = xi(s, a) + gamma sum_s' P(s'|s, a) sum_a' pi(a'|s') mu^pi(s', a')``
-    for an unbatched model: ``xi_table`` is ``[S, A, k]``, the result ``[S, A, k]``.
+def exact_feature_values(
+    mdp: TabularMDP, policy: Tensor, xi_table: Tensor, *, dense: Tensor | None = None
+) -> Tensor:
+    """``V^pi_xi(s) = sum_a pi(a|s) mu^pi(s, a)`` for every feature, ``[S, k]``: the policy's
+    value of each reward feature (an unbatched model).
 
-    One LU factorisation of ``I - gamma P_pi`` serves all k features (dense up to 4096 states);
-    larger models use the sparse fixed-point iteration on every feature at once.
+    One LU factorisation of ``I - gamma P_pi`` serves all k features (dense up to 4096 states;
+    pass ``dense = mdp.dense_transitions()`` to reuse it across calls); larger models use the
+    sparse fixed-point iteration on every feature at once.
     """
     if mdp.batch_shape:
-        raise ValueError("exact_feature_expectations takes one MDP; loop over the batch")
+        raise ValueError("exact feature expectations take one MDP; loop over the batch")
     s = mdp.n_states
     xi_table = xi_table.to(torch.float64)
     pi = policy.to(torch.float64)
     xi_pi = torch.einsum("sa,sak->sk", pi, xi_table)  # [S, k]
     g = float(mdp.gamma)
     if s <= 4096:
-        p_pi = torch.einsum("sa,sat->st", pi, mdp.dense_transitions())
+        p = mdp.dense_transitions() if dense is None else dense
+        p_pi = torch.einsum("sa,sat->st", pi, p)
         eye = torch.eye(s, dtype=torch.float64, device=p_pi.device)
-        v = torch.linalg.solve(eye - g * p_pi, xi_pi)  # [S, k]
-    else:
-        v = xi_pi.clone()
-        bound = 1e-11 * (1 - g) / max(g, 1e-300)
-        for _ in range(100_000):
-            v_new = xi_pi + g * torch.einsum("sa,ksa->sk", pi, mdp.expect(v.T))
-            step = (v_new - v).abs().max().item()
-            v = v_new
-            if step <= bound:
-                break
+        return torch.linalg.solve(eye - g * p_pi, xi_pi)
+    v = xi_pi.clone()
+    bound = 1e-11 * (1 - g) / max(g, 1e-300)
+    for _ in range(100_000):
+        v_new = xi_pi + g * torch.einsum("sa,ksa->sk", pi, mdp.expect(v.T))
+        step = (v_new - v).abs().max().item()
+        v = v_new
+        if step <= bound:
+            break
+    return v
+
+
+def exact_feature_expectations(
+    mdp: TabularMDP, policy: Tensor, xi_table: Tensor, *, dense: Tensor | None = None
+) -> Tensor:
+    """Exact ``mu^pi(s, a) = xi(s, a) + gamma sum_s' P(s'|s, a) sum_a' pi(a'|s') mu^pi(s', a')``
+    for an unbatched model: ``xi_table`` is ``[S, A, k]``, the result ``[S, A, k]``."""
+    v = exact_feature_values(mdp, policy, xi_table, dense=dense)
+    g = float(mdp.gamma)
+    if dense is not None or mdp.n_states <= 4096:
+        p = mdp.dense_transitions() if dense is None else dense
+        return xi_table.to(torch.float64) + g * torch.einsum("sat,tk->sak", p, v)
     # mu(s, a) = xi(s, a) + gamma E_{s'}[V(s')] for every feature: expect() works on [k, S]
-    return xi_table + g * mdp.expect(v.T).permute(1, 2, 0)
+    return xi_table.to(torch.float64) + g * mdp.expect(v.T).permute(1, 2, 0)
 
 
 @dataclass
@@ -158,7 +189,7 @@ class LSPIResult:
 
     def q(self, states: Tensor) -> Tensor:
         """``[N, A]`` Q-values."""
-        return self.phi(states).to(self.w.dtype) @ self.w
+        return self.phi.contract(states, self.w)
 
     def greedy_probs(self, states: Tensor) -> Tensor:
         """The policy uniform over the greedy set of Q at ``states``, ``[N, A]``."""
@@ -179,9 +210,8 @@ def lstdq(
     """LSTDQ: ``w = (A + ridge I)^{-1} b`` with ``A = sum phi(s,a)(phi(s,a) - gamma phi(s',
     pi))^T`` and ``b = sum phi(s,a) r`` (SPEC section 7); ``next_probs`` is pi at ``s'``."""
     f = phi(data.states, data.actions).to(torch.float64)
-    phi_next = (next_probs.unsqueeze(-1).to(torch.float64) * phi(data.next_states)).sum(-2)
-    a_mat = f.T @ (f - gamma * phi_next)
-    return _ridge_solve(a_mat, f.T @ rewards.to(torch.float64), ridge)
+    phi_next = phi.expected(data.next_states, next_probs).to(torch.float64)
+    return _lstd_solve(f, phi_next, gamma, rewards.to(torch.float64), ridge)
 
 
 def lspi(
@@ -196,13 +226,31 @@ def lspi(
 ) -> LSPIResult:
     """LSPI: LSTDQ evaluation + greedy improvement from ``w = 0`` until ``||w' - w|| < tol`` or
     ``max_iter`` iterations (SPEC section 7). ``rewards`` are the candidate reward at the
-    samples, ``[N]``. The greedy policy is uniform over ties (at ``w = 0``: uniform)."""
+    samples, ``[N]``. The greedy policy is uniform over ties (at ``w = 0``: uniform).
+
+    Everything that does not depend on the policy (the features of the samples, ``F^T F``,
+    ``F^T r``) is computed once; an iteration costs one ``F^T Phi'_pi`` product and a solve, on
+    the features the data activates (see :func:`_lstd_solve`; the same solution as
+    :func:`lstdq` at every iteration).
+    """
     if len(data) == 0:
         raise ValueError("LSPI needs transitions (D_R is empty)")
+    f = phi(data.states, data.actions).to(torch.float64)
+    psi_next = phi.psi(data.next_states).to(torch.float64)
+    # phi(s', pi) = psi(s') ⊗ pi(.|s') is active only where psi(s') is: fix the active set once
+    active_state = (psi_next != 0).any(0)
+    active_next = active_state.repeat_interleave(phi.n_actions)
+    active = torch.nonzero((f != 0).any(0) | active_next).squeeze(-1)
+    fa = f[:, active]
+    gram, b = fa.T @ fa, fa.T @ rewards.to(torch.float64)
+    eye = torch.eye(len(active), dtype=torch.float64, device=f.device)
     w = torch.zeros(phi.dim, dtype=torch.float64, device=data.states.device)
     result = LSPIResult(w, phi, 0, False)
     for it in range(1, max_iter + 1):
-        w_new = lstdq(data, phi, rewards, gamma, result.greedy_probs(data.next_states), ridge=ridge)
+        probs = result.greedy_probs(data.next_states)  # [N, A]
+        g = (psi_next.unsqueeze(-1) * probs.unsqueeze(-2)).flatten(-2)[:, active]
+        w_new = torch.zeros_like(w)
+        w_new[active] = torch.linalg.solve(gram - gamma * (fa.T @ g) + ridge * eye, b)
         done = float((w_new - result.w).norm()) < tol
         result = LSPIResult(w_new, phi, it, done)
         if done:

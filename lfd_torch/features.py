@@ -152,6 +152,19 @@ class StateActionFeatures(nn.Module):
         self.n_actions = int(n_actions)
         self.dim = psi.dim * self.n_actions
 
+    def expected(self, states: Tensor, probs: Tensor) -> Tensor:
+        """``sum_a pi(a|s) phi(s, a) = psi(s) ⊗ pi(.|s)``, ``[N, dim]``, without the
+        ``[N, A, dim]`` tensor of every action."""
+        f = self.psi(states)
+        return (f.unsqueeze(-1) * probs.to(f.dtype).unsqueeze(-2)).flatten(-2)
+
+    def contract(self, states: Tensor, weight: Tensor) -> Tensor:
+        """``phi(s, a)^T W`` for every action, ``[N, A, *W.shape[1:]]``, as ``psi(s)^T W_a``:
+        the cost of one ``[N, k] x [k, ...]`` product instead of ``[N, A, k * A]``."""
+        f = self.psi(states).to(weight.dtype)
+        w = weight.reshape(self.psi.dim, self.n_actions, *weight.shape[1:])
+        return torch.einsum("nk,ka...->na...", f, w)
+
     def forward(self, states: Tensor, actions: Tensor | None = None) -> Tensor:
         f = self.psi(states)  # [N, k]
         eye = torch.eye(self.n_actions, dtype=f.dtype, device=f.device)

@@ -9,18 +9,31 @@ from typing import Any
 
 __all__ = ["TAGS", "RunLogger"]
 
-# The tags lfd_torch writes, and what each means (the README's table is generated from this).
+# The tags lfd_torch writes, and what each means (tests/test_readme.py keeps the README's table
+# equal to this).
 TAGS: dict[str, str] = {
     "loss/total": "training objective: data term + weighted constraints",
     "loss/margin": "large-margin classification loss on the expert pairs D_CE",
     "loss/constraint": "weighted sum of the reward constraints (RCAL: lambda * mean |J*Q|)",
     "train/expert_accuracy": "probability that the greedy policy picks the expert's action on D_E",
     "train/grad_norm": "norm of the (sub)gradient of the objective",
-    "train/feature_gap": "trajectory matching: ||mu_E - mu|| of the current output, per MDP solve",
-    "train/iterate_gap": "trajectory matching: ||mu_E - mu|| of the iteration's own policy",
-    "eval/T": "the paper's criterion T on the true model (IRL: of the re-optimised reward)",
+    "train/feature_gap": (
+        "trajectory matching: the norm of mu_E - mu for the current output, per MDP solve"
+    ),
+    "train/iterate_gap": (
+        "trajectory matching: the norm of mu_E - mu for the iteration's own policy"
+    ),
+    "eval/T": (
+        "the paper's criterion T on the true model (lower is better; "
+        "IRL: of the re-optimised reward)"
+    ),
     "eval/T_policy": "CSI / SCIRL: T of the greedy policy of the score function",
-    "eval/T_mixture": "Proj / MWAL: T of the state-wise mixture policy",
+    "eval/T_mixture": (
+        "Proj / MWAL: T of the mixture (one iterate drawn per episode with the algorithm's weights)"
+    ),
+    "eval/T_mixture_stationary": (
+        "Proj / MWAL: T of the state-wise average of the iterates (the policy in `policy.npy`)"
+    ),
 }
 
 

@@ -24,7 +24,7 @@ from torch import Tensor
 from lfd_torch.batch_rl import (
     LSPIResult,
     RewardFeatures,
-    exact_feature_expectations,
+    exact_feature_values,
     lspi,
     lstd_mu,
 )
@@ -104,6 +104,8 @@ class ExactSolver:
         self.xi_table = xi_table.to(device=mdp.device, dtype=torch.float64)
         self.n_states, self.n_actions = mdp.n_states, mdp.n_actions
         self.calls = 0
+        # the dense kernel, built once, serves every exact evaluation of the run
+        self._dense = mdp.dense_transitions() if mdp.n_states <= 4096 else None
 
     def q(self, reward: RewardLike) -> Tensor:
         table = _reward_table(reward, self.n_states, self.n_actions, self.mdp.device)
@@ -114,8 +116,8 @@ class ExactSolver:
         return greedy_policy(self.q(reward))
 
     def feature_expectations(self, policy: Tensor) -> Tensor:
-        mu = exact_feature_expectations(self.mdp, policy, self.xi_table)
-        return mean_feature_expectation(policy, mu)
+        # mu^pi(rho) = mean_s sum_a pi(a|s) mu^pi(s, a) = mean_s V^pi_xi(s): no [S, A, k] needed
+        return exact_feature_values(self.mdp, policy, self.xi_table, dense=self._dense).mean(0)
 
 
 class LSPISolver:

@@ -411,11 +411,11 @@ def fit_problem(
         # value is the weighted sum of the iterates' values, so T_mixture = sum_i w_i T(pi_i)
         # (the expert is optimal: V_E >= V^pi_i everywhere). The state-wise average policy,
         # a different (stationary) policy, is what policy.npy holds: T_mixture_stationary.
-        metrics["T_mixture_stationary"] = metrics.get("T_mixture")
         metrics["T_mixture"] = sum(
             float(w) * evaluator.policy(pi)["T"]
             for w, pi in zip(outcome.weights, outcome.policies, strict=True)
         )
+        logger.scalar("eval/T_mixture", metrics["T_mixture"], trainer.log_offset + trainer.steps)
     if problem.mdp is None and problem.env is not None and result.score is not None:
         score = result.score
 

@@ -120,3 +120,22 @@ def test_on_policy_lstd_needs_two_step_trajectories() -> None:
     psi = TabularFeatures(2)
     with pytest.raises(ValueError, match="at least two transitions"):
         lstd_mu(d, StateActionFeatures(psi, 1), _state_xi(psi), 0.9)
+
+
+@pytest.mark.parametrize("basis", ["tabular", "rbf"])
+def test_lspi_equals_the_plain_lstdq_iteration(garnet, basis: str) -> None:
+    """lspi reuses F^T F and the active set across iterations: it must give the iterates of
+    LSTDQ + greedy improvement computed from scratch."""
+    from lfd_torch.batch_rl import LSPIResult, lspi, lstdq
+    from lfd_torch.data import uniform_policy
+    from lfd_torch.features import RBFFeatures
+
+    d = sample_mdp(garnet.mdp, garnet.expert_policy, n_trajectories=5, horizon=20, rng=0)
+    d = d + sample_mdp(garnet.mdp, uniform_policy(100, 5), n_trajectories=200, horizon=5, rng=1)
+    psi = TabularFeatures(100) if basis == "tabular" else RBFFeatures(garnet.coords)
+    phi, r = StateActionFeatures(psi, 5), garnet.mdp.reward[d.states, d.actions]
+    fast = lspi(d, phi, r, 0.9, max_iter=8)
+    ref = LSPIResult(torch.zeros(phi.dim, dtype=torch.float64), phi, 0, False)
+    for _ in range(fast.iterations):
+        ref = LSPIResult(lstdq(d, phi, r, 0.9, ref.greedy_probs(d.next_states)), phi, 0, False)
+    torch.testing.assert_close(fast.w, ref.w, rtol=0, atol=1e-9)

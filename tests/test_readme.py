@@ -15,3 +15,11 @@ def test_readme_python_blocks_run() -> None:
     for block in blocks:
         exec(compile(block, str(README), "exec"), namespace)  # noqa: S102
     assert 0 <= float(namespace["result"].metrics["seconds"])  # type: ignore[union-attr]
+
+
+def test_readme_tensorboard_table_lists_every_tag() -> None:
+    from lfd_torch.logging import TAGS
+
+    text = README.read_text().replace("\\|", "|")  # pipes are escaped in the table
+    for tag, meaning in TAGS.items():
+        assert f"| `{tag}` | {meaning} |" in text, tag

@@ -107,7 +107,7 @@ def test_proj_mixture_is_the_projection_point() -> None:
     torch.testing.assert_close(
         result.policy, torch.einsum("n,nsa->sa", lam, torch.stack(trainer.policies[: len(lam)]))
     )
-    assert result.policy_suffix == "_mixture"
+    assert result.policy_suffix == "_mixture_stationary"
     # the reward is w = mu_E - mu_bar^(i-1) of the best iteration, over every (s, a)
     torch.testing.assert_close(result.reward[:, 0], trainer.last_run.outcome.theta)
     torch.testing.assert_close(result.reward, result.reward[:, :1].expand(-1, 5))
@@ -163,7 +163,11 @@ def test_fit_logs_the_gap_and_evaluates_the_output() -> None:
     def evaluate(policy: torch.Tensor) -> dict[str, float]:
         return {"T": normalized_error(g.mdp, policy).item()}
 
-    for name, key in (("proj", "T_mixture"), ("mwal", "T_mixture"), ("mmp", "T")):
+    for name, key in (
+        ("proj", "T_mixture_stationary"),
+        ("mwal", "T_mixture_stationary"),
+        ("mmp", "T"),
+    ):
         logger = Recorder()
         result = ALGOS[name](features=TabularFeatures(100), logger=logger, n_iterations=4).fit(
             batch, mdp=g.mdp, evaluate=evaluate

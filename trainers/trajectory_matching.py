@@ -276,5 +276,6 @@ class TrajectoryMatchingTrainer(Trainer):
             reward=reward,
             metrics=metrics,
             history=history,
-            policy_suffix="_mixture" if out.weights is not None else "",
+            # the application scores the per-episode mixture as T_mixture (lfd_torch.train)
+            policy_suffix="_mixture_stationary" if out.weights is not None else "",
         )
