@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 import operator
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lfd_torch.atomic import atomic_open
 from lfd_torch.mdp import TabularMDP, solve
 
 __all__ = ["Garnet", "make_garnet", "grid_coords", "load_mdp_npz", "MDP_FILENAME"]
@@ -272,16 +272,8 @@ class Garnet:
             "gamma": np.asarray(float(self.mdp.gamma), dtype=np.float64),
             "coords": np.asarray(self.coords, dtype=np.int64),
         }
-        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, target)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_open(target) as f:
+            np.savez(f, **arrays)
         return target
 
     @classmethod

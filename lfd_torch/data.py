@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import uuid
 import zipfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lfd_torch.atomic import atomic_open
 from lfd_torch.mdp import TabularMDP
 
 __all__ = [
@@ -213,15 +213,8 @@ class Transitions:
         ``path`` with ``os.replace`` (atomic on one file system). ``path`` is used as given.
         """
         self.validate()
-        path = Path(path)
-        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")  # same dir: same file system
-        try:
-            with open(tmp, "xb") as f:
-                np.savez_compressed(f, **self.as_numpy())
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+        with atomic_open(path) as f:
+            np.savez_compressed(f, **self.as_numpy())
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Transitions:

@@ -15,13 +15,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import tempfile
 import time
 
 import numpy as np
 import torch
 
+from lfd_torch.atomic import atomic_write_text
 from lfd_torch.data import uniform_policy
 from lfd_torch.evaluation import normalized_error
 from lfd_torch.train import ALGOS, Evaluator, TrainConfig, fit_problem, make_problem
@@ -85,10 +84,7 @@ def main() -> None:
             secs = "" if algo == "uniform" else f"{row['seconds']:.3f}"
             print(f"| {setting} | {algo} | {row['T']:.3f} | {second} | {secs} |", flush=True)
     if args.json:
-        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(args.json)) or ".")
-        with os.fdopen(fd, "w") as f:
-            json.dump({"args": vars(args), "rows": rows}, f, indent=2)
-        os.replace(tmp, args.json)
+        atomic_write_text(args.json, json.dumps({"args": vars(args), "rows": rows}, indent=2))
 
 
 if __name__ == "__main__":

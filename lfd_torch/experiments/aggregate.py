@@ -18,7 +18,6 @@ import io
 import json
 import math
 import os
-import tempfile
 import warnings
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -26,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from lfd_torch.atomic import atomic_write_bytes
 from lfd_torch.evaluation import per_garnet_stats
 from lfd_torch.experiments.figures import ALGORITHMS, FIGURES
 
@@ -248,24 +248,8 @@ def summarize(records: Sequence[dict[str, Any]], *, seed: int = 0) -> list[dict[
 
 
 def _atomic_write_bytes(path: PathLike, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file in the same directory + ``os.replace``,
-    so a reader never sees a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """Write ``data`` to ``path`` atomically (:mod:`lfd_torch.atomic`)."""
+    return atomic_write_bytes(path, data)
 
 
 def write_summary_csv(rows: Sequence[dict[str, Any]], path: PathLike) -> Path:

@@ -13,7 +13,6 @@ import dataclasses
 import json
 import os
 import sys
-import tempfile
 import time
 import zlib
 from collections.abc import Callable, Iterable
@@ -25,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from lfd_torch.atomic import atomic_write_text
 from lfd_torch.experiments.figures import FIGURES, Sweep, algorithm_overrides
 
 __all__ = ["Unit", "units_of", "run_unit", "ResultStore", "run_sweep", "SweepMismatch"]
@@ -163,7 +163,7 @@ class ResultStore:
                         "start over"
                     )
                 (out / RESULTS).unlink(missing_ok=True)
-        _atomic_write(meta, json.dumps({"hash": self.hash, "sweep": sweep.to_json()}, indent=2))
+        atomic_write_text(meta, json.dumps({"hash": self.hash, "sweep": sweep.to_json()}, indent=2))
         self.path = out / RESULTS
         self.per_unit = len(sweep.h_grid) * len(sweep.algorithms)
         self.done = self._recover()
@@ -190,7 +190,7 @@ class ResultStore:
         done = {k for k, c in counts.items() if c == self.per_unit}
         kept = [r for r in records if (r["figure"], r["garnet"], r["dataset"]) in done]
         if len(kept) != len(records) or (text and not text.endswith("\n")):
-            _atomic_write(self.path, "".join(json.dumps(r) + "\n" for r in kept))
+            atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in kept))
         return done
 
     def append(self, records: list[dict[str, Any]]) -> None:
@@ -201,15 +201,6 @@ class ResultStore:
             os.fsync(fd)
         finally:
             os.close(fd)
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _progress(total: int, initial: int, enabled: bool) -> Any:
