@@ -174,11 +174,18 @@ def _garnet_problem(cfg: TrainConfig) -> Problem:
         horizon=cfg.nonexpert_horizon,
         rng=rng,
     )
+    return garnet_problem(garnet, expert, nonexpert, cfg.gamma)
+
+
+def garnet_problem(
+    garnet: Any, expert: Transitions, nonexpert: Transitions, gamma: float
+) -> Problem:
+    """A Garnet with D_E and D_NE: D_R = D_E ∪ D_NE, the model kept for evaluation."""
     return Problem(
         expert=expert,
         transitions=expert + nonexpert if len(nonexpert) else expert,
         n_actions=garnet.n_actions,
-        gamma=cfg.gamma,
+        gamma=gamma,
         n_states=garnet.n_states,
         mdp=garnet.mdp,
         coords=garnet.coords,

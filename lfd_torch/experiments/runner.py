@@ -65,7 +65,7 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
 
     from envs import make_garnet
     from lfd_torch.data import sample_mdp, uniform_policy
-    from lfd_torch.train import Evaluator, Problem, TrainConfig, fit_problem
+    from lfd_torch.train import Evaluator, TrainConfig, fit_problem, garnet_problem
 
     torch.set_num_threads(threads)
     fig = FIGURES[unit.figure]
@@ -83,15 +83,7 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
         d_ne = sample_mdp(
             garnet.mdp, uniform, n_trajectories=sweep.l_ne, horizon=sweep.h_ne, rng=rng
         )
-        problem = Problem(
-            expert=d_e,
-            transitions=d_e + d_ne,
-            n_actions=garnet.n_actions,
-            gamma=sweep.gamma,
-            n_states=garnet.n_states,
-            mdp=garnet.mdp,
-            coords=garnet.coords,
-        )
+        problem = garnet_problem(garnet, d_e, d_ne, sweep.gamma)
         for name in sweep.algorithms:
             overrides = algorithm_overrides(name, fig)
             boosted = overrides.get("score") == "boosted"
