@@ -222,6 +222,7 @@ class Trainer:
         loss at least as low, which is what SPEC section 7 asks of an optimiser).
         """
         start = time.perf_counter()
+        evaluate = self._timed(evaluate)
         self.generator = seed_everything(self.seed)
         self.log_offset = 0  # build_score may move it (a warm start logs its own steps first)
         batch = batch.to(self.device)
@@ -245,8 +246,25 @@ class Trainer:
             self.logger.scalars(
                 {f"eval/{k}": v for k, v in final.items()}, self.log_offset + self.steps
             )
-        result.metrics["seconds"] = time.perf_counter() - start
+        # the learner's time: the evaluations on the true model are not part of it
+        result.metrics["seconds"] = time.perf_counter() - start - self._eval_seconds
         return result
+
+    def _timed(
+        self, evaluate: Callable[[Tensor], dict[str, float]] | None
+    ) -> Callable[[Tensor], dict[str, float]] | None:
+        self._eval_seconds = 0.0
+        if evaluate is None:
+            return None
+
+        def timed(policy: Tensor) -> dict[str, float]:
+            t0 = time.perf_counter()
+            try:
+                return evaluate(policy)
+            finally:
+                self._eval_seconds += time.perf_counter() - t0
+
+        return timed
 
     def _optimise(
         self,
