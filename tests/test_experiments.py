@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from lfd_torch.experiments import Sweep, SweepMismatch, run_sweep
@@ -161,3 +162,21 @@ def test_quick_preset_cli_end_to_end(tmp_path: Path) -> None:
     )
     assert rc == 0
     assert len(records(tmp_path / "results.jsonl")) == 1 * 2 * 2 * 2
+
+
+def test_report_writes_summary_figures_claims_and_tensorboard(tmp_path: Path) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from lfd_torch.experiments.aggregate import write_all
+
+    sweep = Sweep(**{**TINY.to_json(), "h_grid": (5, 10)})
+    store = run_sweep(sweep, tmp_path, workers=1, progress=False)
+    paths = write_all(store.path, tmp_path)
+    assert {"summary", "claims", "fig7", "tensorboard"} <= set(paths)
+    acc = EventAccumulator(str(tmp_path / "tensorboard" / "fig7" / "SCIRL"))
+    acc.Reload()
+    points = acc.Scalars("eval/T")
+    assert [p.step for p in points] == [5, 10]
+    rows = records(store.path)
+    mean_5 = np.mean([r["T"] for r in rows if r["algo"] == "SCIRL" and r["H_E"] == 5])
+    assert points[0].value == pytest.approx(mean_5, rel=1e-6)

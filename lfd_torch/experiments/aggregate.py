@@ -761,9 +761,9 @@ def write_claims_md(claims: Sequence[dict[str, Any]], path: PathLike) -> Path:
 
 
 def write_all(records_path: PathLike, out_dir: PathLike, *, seed: int = 0) -> dict[str, Path]:
-    """Load ``records_path``, write ``summary.csv``, ``fig{N}.png`` for every figure present and
-    ``claims.md`` into ``out_dir`` (created if needed). Returns their paths: keys ``summary``,
-    ``claims`` and ``fig{N}``."""
+    """Load ``records_path``, write ``summary.csv``, ``fig{N}.png`` for every figure present,
+    ``claims.md`` and the ``tensorboard/`` runs into ``out_dir`` (created if needed). Returns
+    their paths: keys ``summary``, ``claims``, ``fig{N}`` and ``tensorboard``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(load_records(records_path), seed=seed)
@@ -771,4 +771,7 @@ def write_all(records_path: PathLike, out_dir: PathLike, *, seed: int = 0) -> di
     for f in sorted({r["figure"] for r in rows if r.get("mean_T") is not None}):
         paths[f"fig{f}"] = plot_figure(rows, f, out / f"fig{f}.png")
     paths["claims"] = write_claims_md(check_claims(rows), out / "claims.md")
+    from lfd_torch.experiments.tensorboard import write_tensorboard
+
+    paths["tensorboard"] = write_tensorboard(rows, out / "tensorboard")
     return paths
