@@ -179,7 +179,7 @@ def test_write_all(tmp_path: Path) -> None:
     ]
     src = write_lines(tmp_path / "results.jsonl", [json.dumps(r) for r in recs])
     paths = A.write_all(src, tmp_path / "agg")
-    assert set(paths) == {"summary", "claims", "fig7", "fig9"}
+    assert set(paths) == {"summary", "claims", "fig7", "fig9", "tensorboard"}
     assert all(p.exists() for p in paths.values())
     assert paths["fig9"].read_bytes()[:8] == PNG_SIGNATURE
     md = paths["claims"].read_text()

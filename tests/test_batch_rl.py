@@ -134,8 +134,18 @@ def test_lspi_equals_the_plain_lstdq_iteration(garnet, basis: str) -> None:
     d = d + sample_mdp(garnet.mdp, uniform_policy(100, 5), n_trajectories=200, horizon=5, rng=1)
     psi = TabularFeatures(100) if basis == "tabular" else RBFFeatures(garnet.coords)
     phi, r = StateActionFeatures(psi, 5), garnet.mdp.reward[d.states, d.actions]
-    fast = lspi(d, phi, r, 0.9, max_iter=8)
-    ref = LSPIResult(torch.zeros(phi.dim, dtype=torch.float64), phi, 0, False)
-    for _ in range(fast.iterations):
-        ref = LSPIResult(lstdq(d, phi, r, 0.9, ref.greedy_probs(d.next_states)), phi, 0, False)
-    torch.testing.assert_close(fast.w, ref.w, rtol=0, atol=1e-9)
+    # iterate k of lspi must be one plain LSTDQ step from the greedy policy of iterate k - 1
+    # (compared step by step, so a rounding-level tie in a greedy set cannot compound)
+    prev = LSPIResult(torch.zeros(phi.dim, dtype=torch.float64), phi, 0, False)
+    f = phi(d.states, d.actions)
+    for k in range(1, 6):
+        fast = lspi(d, phi, r, 0.9, max_iter=k, tol=0.0)
+        probs = prev.greedy_probs(d.next_states)
+        step = lstdq(d, phi, r, 0.9, probs)
+        # the same matrix summed in another order (F^T F - gamma F^T G against F^T (F - gamma
+        # G)): they agree to the rounding the solve amplifies, cond(A) * eps * |w|
+        g = phi.expected(d.next_states, probs)
+        a_mat = f.T @ (f - 0.9 * g) + 1e-2 * torch.eye(phi.dim, dtype=torch.float64)
+        bound = 10 * torch.linalg.cond(a_mat).item() * 2.2e-16 * step.abs().max().item()
+        torch.testing.assert_close(fast.w, step, rtol=0, atol=max(bound, 1e-12))
+        prev = fast
