@@ -23,6 +23,8 @@ from lfd_torch.data import Transitions
 from lfd_torch.features import StateActionFeatures
 from lfd_torch.mdp import TabularMDP
 
+nn_one_hot = torch.nn.functional.one_hot
+
 __all__ = [
     "RewardFeatures",
     "LinearFeatureExpectations",
@@ -229,28 +231,42 @@ def lspi(
     samples, ``[N]``. The greedy policy is uniform over ties (at ``w = 0``: uniform).
 
     Everything that does not depend on the policy (the features of the samples, ``F^T F``,
-    ``F^T r``) is computed once; an iteration costs one ``F^T Phi'_pi`` product and a solve, on
-    the features the data activates (see :func:`_lstd_solve`; the same solution as
-    :func:`lstdq` at every iteration).
+    ``F^T r``) is computed once; an iteration costs one ``F^T Phi'_pi`` product, done block by
+    block on the structure ``phi = psi ⊗ e_a`` (``N k (k A)`` flops instead of ``N (k A)^2``),
+    and a solve on the features the data activates (see :func:`_lstd_solve`). Every iterate is
+    the one :func:`lstdq` computes from the previous greedy policy (a test checks it).
     """
     if len(data) == 0:
         raise ValueError("LSPI needs transitions (D_R is empty)")
-    f = phi(data.states, data.actions).to(torch.float64)
+    n_a = phi.n_actions
+    psi_s = phi.psi(data.states).to(torch.float64)
     psi_next = phi.psi(data.next_states).to(torch.float64)
-    # phi(s', pi) = psi(s') ⊗ pi(.|s') is active only where psi(s') is: fix the active set once
-    active_state = (psi_next != 0).any(0)
-    active_next = active_state.repeat_interleave(phi.n_actions)
-    active = torch.nonzero((f != 0).any(0) | active_next).squeeze(-1)
+    # states (psi columns) the data never touches give all-zero rows and columns: drop them
+    cols = torch.nonzero((psi_s != 0).any(0) | (psi_next != 0).any(0)).squeeze(-1)
+    psi_s, psi_next = psi_s[:, cols], psi_next[:, cols]
+    k = len(cols)
+    f = (psi_s.unsqueeze(-1) * nn_one_hot(data.actions, n_a).unsqueeze(-2)).flatten(-2)
+    active = torch.nonzero((f != 0).any(0) | (psi_next != 0).any(0).repeat_interleave(n_a))
+    active = active.squeeze(-1)
     fa = f[:, active]
     gram, b = fa.T @ fa, fa.T @ rewards.to(torch.float64)
     eye = torch.eye(len(active), dtype=torch.float64, device=f.device)
+    by_action = [torch.nonzero(data.actions == a).squeeze(-1) for a in range(n_a)]
     w = torch.zeros(phi.dim, dtype=torch.float64, device=data.states.device)
+    full_index = (cols.unsqueeze(-1) * n_a + torch.arange(n_a, device=cols.device)).flatten()
     result = LSPIResult(w, phi, 0, False)
     for it in range(1, max_iter + 1):
         probs = result.greedy_probs(data.next_states)  # [N, A]
-        g = (psi_next.unsqueeze(-1) * probs.unsqueeze(-2)).flatten(-2)[:, active]
+        g = (psi_next.unsqueeze(-1) * probs.unsqueeze(-2)).flatten(-2)  # phi(s', pi)
+        # F^T G block by block: row (j, a) only sees the samples that took action a, so the
+        # product costs N k (k A) instead of N (k A)^2
+        cross = torch.zeros(k, n_a, k * n_a, dtype=torch.float64, device=f.device)
+        for a, idx in enumerate(by_action):
+            if len(idx):
+                cross[:, a] = psi_s[idx].T @ g[idx]
+        cross = cross.reshape(k * n_a, k * n_a)[active][:, active]
         w_new = torch.zeros_like(w)
-        w_new[active] = torch.linalg.solve(gram - gamma * (fa.T @ g) + ridge * eye, b)
+        w_new[full_index[active]] = torch.linalg.solve(gram - gamma * cross + ridge * eye, b)
         done = float((w_new - result.w).norm()) < tol
         result = LSPIResult(w_new, phi, it, done)
         if done:
