@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from lfd_torch.features import StateFeatures
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import BoostedScore, ScoreFunction
-from trainers.base import Batch
+from trainers.base import Batch, _improves
 from trainers.classif import ClassifTrainer
 from trainers.constraints import L1Sparsity, RewardConstraint
 
@@ -183,16 +183,14 @@ class BoostedRCALTrainer(ClassifTrainer):
         for t in range(n_steps + 1):
             q = values.clone().requires_grad_(True)
             point_score = _PointScore(q, position)
-            data = self.data_loss(point_score, batch, mdp)
-            constraint = torch.zeros((), dtype=torch.float64)
-            if constrained:
-                for c, weight in self.constraints:
-                    if weight != 0:
-                        constraint = constraint + weight * c.penalty(point_score, batch, mdp)
-            total = data + constraint
+            if constrained:  # the base class's objective: data term + weighted constraints
+                total, data, constraint = self.objective(point_score, batch, mdp)
+            else:  # the Classif warm start
+                total = data = self.data_loss(point_score, batch, mdp)
+                constraint = torch.zeros((), dtype=total.dtype)
             if not torch.isfinite(total):
                 raise FloatingPointError(f"{self.name}: the criterion became {total.item()}")
-            if total.item() < best - 1e-12 * max(1.0, abs(best)) or not math.isfinite(best):
+            if _improves(total.item(), best):
                 best, best_n = total.item(), score.n_used
             if t % self.log_every == 0 or t == n_steps:
                 self.logger.scalars(

@@ -9,7 +9,6 @@ already there (and drops a unit whose records a kill cut short).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import sys
@@ -98,7 +97,7 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
                 expert_horizon=h_e,
                 nonexpert_trajectories=sweep.l_ne,
                 nonexpert_horizon=sweep.h_ne,
-                **_solver_fields(sweep),
+                solver_iterations=sweep.solver_iterations,
                 **overrides,
             )
             _, m = fit_problem(cfg, problem, evaluator=evaluator)
@@ -120,13 +119,6 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
                 }
             )
     return records
-
-
-def _solver_fields(sweep: Sweep) -> dict[str, Any]:
-    from lfd_torch.train import TrainConfig
-
-    names = {f.name for f in dataclasses.fields(TrainConfig)}
-    return {"solver_iterations": sweep.solver_iterations} if "solver_iterations" in names else {}
 
 
 class SweepMismatch(Exception):
