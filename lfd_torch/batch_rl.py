@@ -32,6 +32,7 @@ __all__ = [
     "monte_carlo_mu",
     "exact_feature_expectations",
     "exact_feature_values",
+    "SampleSystem",
     "LSPIResult",
     "lstdq",
     "lspi",
@@ -73,6 +74,112 @@ def _lstd_solve(f: Tensor, f_next: Tensor, gamma: float, y: Tensor, ridge: float
     return out
 
 
+class SampleSystem:
+    """The policy-independent parts of LSTD on one data set, for ``phi = psi ⊗ e_a``.
+
+    LSTDQ and off-policy LSTD-mu both solve ``(F^T F - gamma F^T G_pi + ridge I) x = F^T Y``
+    with ``F = phi(s, a)`` and ``G_pi = psi(s') ⊗ pi(.|s')``. Built once per data set (an
+    :class:`~lfd_torch.solvers.LSPISolver` keeps one for its 10 solves and their LSTD-mu
+    estimates), it holds:
+
+    - the features the samples touch: the others have all-zero rows and an exactly-zero
+      solution;
+    - ``F^T F`` block by block (row ``(j, a)`` only sees the samples that took ``a``);
+    - ``H[a, u, j] = sum_{n: a_n = a, s'_n = u} psi_j(s_n)`` over the distinct next states ``u``,
+      so that ``F^T G_pi = sum_u H[., u, .] (psi(u) ⊗ pi(.|u))`` costs ``A U k (k A)`` flops for
+      a policy given state by state, against ``N (k A)^2`` for the dense product (when the data
+      repeats next states, ``A U < N``; otherwise the per-action product, ``N k (k A)``, is used).
+
+    Same matrices as the dense formula, summed in another order (a test compares them).
+    """
+
+    def __init__(
+        self, phi: StateActionFeatures, states: Tensor, actions: Tensor, next_states: Tensor
+    ) -> None:
+        if len(states) == 0:
+            raise ValueError("LSTD needs transitions (the data set is empty)")
+        self.phi, self.n_a = phi, phi.n_actions
+        dev = states.device
+        psi_s = phi.psi(states).to(torch.float64)
+        states_next = next_states
+        uniq, inv = torch.unique(states_next, dim=0, return_inverse=True)
+        psi_u = phi.psi(uniq).to(torch.float64)
+        touched = (psi_s != 0).any(0) | (psi_u != 0).any(0)
+        self.cols = torch.nonzero(touched).squeeze(-1)
+        self.k = k = len(self.cols)
+        self.psi_s, self.psi_u = psi_s[:, self.cols], psi_u[:, self.cols]
+        self.next_states_unique = uniq
+        self.inv = inv
+        n_a = self.n_a
+        # feature (j, a) of the restricted basis is j * A + a. Active: nonzero at some sample.
+        # A feature that no sample touches has a zero row in F^T (F - gamma G) and in F^T Y,
+        # so its solution is exactly 0 and its column only ever multiplies that 0: drop both
+        at_sample = torch.zeros(k, n_a, dtype=torch.bool, device=dev)
+        nz = torch.nonzero(self.psi_s != 0)
+        at_sample[nz[:, 1], actions[nz[:, 0]]] = True
+        self.active = torch.nonzero(at_sample.flatten()).squeeze(-1)
+        self.by_action = [torch.nonzero(actions == a).squeeze(-1) for a in range(n_a)]
+        gram = torch.zeros(k, n_a, k, n_a, dtype=torch.float64, device=dev)
+        for a, idx in enumerate(self.by_action):
+            x = self.psi_s[idx]
+            gram[:, a, :, a] = x.T @ x
+        self.gram = gram.reshape(k * n_a, k * n_a)[self.active][:, self.active]
+        n_u = len(uniq)
+        self.aggregated = n_a * n_u < len(states)
+        if self.aggregated:
+            h = torch.zeros(n_a * n_u, k, dtype=torch.float64, device=dev)
+            h.index_add_(0, actions * n_u + inv, self.psi_s)
+            self.h = h.reshape(n_a, n_u, k)
+        # index of restricted feature (j, a) in the full basis
+        full = self.cols.unsqueeze(-1) * n_a + torch.arange(n_a, device=dev)
+        self.full_index = full.flatten()[self.active]
+        self.eye = torch.eye(len(self.active), dtype=torch.float64, device=dev)
+
+    @classmethod
+    def of(cls, data: Transitions, phi: StateActionFeatures) -> SampleSystem:
+        """The system of every transition of ``data``."""
+        return cls(phi, data.states, data.actions, data.next_states)
+
+    def ft(self, y: Tensor) -> Tensor:
+        """``F^T Y`` on the active features, ``[n_active, *Y.shape[1:]]``."""
+        y = y.to(torch.float64)
+        out = torch.zeros(self.k, self.n_a, *y.shape[1:], dtype=torch.float64, device=y.device)
+        for a, idx in enumerate(self.by_action):
+            out[:, a] = torch.tensordot(self.psi_s[idx], y[idx], dims=([0], [0]))
+        return out.reshape(self.k * self.n_a, *y.shape[1:])[self.active]
+
+    def cross(self, probs: Tensor, *, per_sample: bool = False) -> Tensor:
+        """``F^T G_pi`` on the active features: ``probs`` is ``pi(.|u)`` at the distinct next
+        states ``[U, A]``, or with ``per_sample`` the next-action probabilities of each
+        transition ``[N, A]`` (on-policy LSTD: the action taken next)."""
+        k, n_a = self.k, self.n_a
+        p = probs.to(torch.float64)
+        if self.aggregated and not per_sample:
+            g_u = (self.psi_u.unsqueeze(-1) * p.unsqueeze(-2)).flatten(-2)  # [U, k A]
+            cross = torch.einsum("auj,um->jam", self.h, g_u)
+        else:
+            psi_next = self.psi_u[self.inv]
+            if not per_sample:
+                p = p[self.inv]
+            g = (psi_next.unsqueeze(-1) * p.unsqueeze(-2)).flatten(-2)  # [N, k A]
+            cross = torch.zeros(k, n_a, k * n_a, dtype=torch.float64, device=g.device)
+            for a, idx in enumerate(self.by_action):
+                if len(idx):
+                    cross[:, a] = self.psi_s[idx].T @ g[idx]
+        return cross.reshape(k * n_a, k * n_a)[self.active][:, self.active]
+
+    def solve(
+        self, probs: Tensor, rhs: Tensor, gamma: float, ridge: float, *, per_sample: bool = False
+    ) -> Tensor:
+        """``(F^T F - gamma F^T G_pi + ridge I)^{-1} rhs`` in the full basis (zeros elsewhere);
+        ``rhs`` is on the active features (from :meth:`ft`), ``probs`` as in :meth:`cross`."""
+        a_mat = self.gram - gamma * self.cross(probs, per_sample=per_sample) + ridge * self.eye
+        sol = torch.linalg.solve(a_mat, rhs)
+        out = torch.zeros(self.phi.dim, *rhs.shape[1:], dtype=torch.float64, device=rhs.device)
+        out[self.full_index] = sol
+        return out
+
+
 def lstd_mu(
     data: Transitions,
     phi: StateActionFeatures,
@@ -81,6 +188,7 @@ def lstd_mu(
     *,
     policy: Callable[[Tensor], Tensor] | None = None,
     ridge: float = 0.1,
+    system: SampleSystem | None = None,
 ) -> LinearFeatureExpectations:
     """LSTD-mu: ``A = sum phi(s,a) (phi(s,a) - gamma phi(s',a'))^T``, ``B = sum phi(s,a) xi^T``,
     ``Omega = (A + ridge I)^{-1} B`` (SPEC section 7).
@@ -88,24 +196,26 @@ def lstd_mu(
     On-policy (``policy=None``): ``a'`` is the action taken next in the same trajectory, and the
     last transition of each trajectory, which has none, is dropped. Off-policy: ``policy(states)
     -> [N, A]`` probabilities give ``phi(s', pi) = sum_a' pi(a'|s') phi(s', a')`` on every
-    transition.
+    transition; ``policy`` must be a function of the state alone (it is evaluated once per
+    distinct next state). ``system`` reuses a :class:`SampleSystem` built on ``data``.
     """
-    if policy is None:
-        nxt = data.next_actions()
-        keep = nxt.valid
-        if not bool(keep.any()):
-            raise ValueError(
-                "on-policy LSTD-mu needs trajectories of at least two transitions "
-                "(each pair (s, a), (s', a') comes from one trajectory)"
-            )
-        s, a, s2 = data.states[keep], data.actions[keep], data.next_states[keep]
-        phi_next = phi(s2, nxt.actions[keep])
-    else:
-        s, a, s2 = data.states, data.actions, data.next_states
-        probs = policy(s2).to(torch.float64)  # [N, A]
-        phi_next = phi.expected(s2, probs)
-    f = phi(s, a).to(torch.float64)
-    omega = _lstd_solve(f, phi_next.to(torch.float64), gamma, xi(s, a).to(torch.float64), ridge)
+    if policy is not None:
+        system = SampleSystem.of(data, phi) if system is None else system
+        probs = policy(system.next_states_unique).to(torch.float64)  # [U, A]
+        y = system.ft(xi(data.states, data.actions))
+        return LinearFeatureExpectations(system.solve(probs, y, gamma, ridge), phi)
+    nxt = data.next_actions()
+    keep = nxt.valid
+    if not bool(keep.any()):
+        raise ValueError(
+            "on-policy LSTD-mu needs trajectories of at least two transitions "
+            "(each pair (s, a), (s', a') comes from one trajectory)"
+        )
+    s, a, s2 = data.states[keep], data.actions[keep], data.next_states[keep]
+    system = SampleSystem(phi, s, a, s2)
+    probs = nn_one_hot(nxt.actions[keep], phi.n_actions)
+    y = system.ft(xi(s, a))
+    omega = system.solve(probs, y, gamma, ridge, per_sample=True)
     return LinearFeatureExpectations(omega, phi)
 
 
@@ -225,48 +335,32 @@ def lspi(
     ridge: float = 1e-2,
     tol: float = 1e-2,
     max_iter: int = 30,
+    system: SampleSystem | None = None,
 ) -> LSPIResult:
     """LSPI: LSTDQ evaluation + greedy improvement from ``w = 0`` until ``||w' - w|| < tol`` or
     ``max_iter`` iterations (SPEC section 7). ``rewards`` are the candidate reward at the
     samples, ``[N]``. The greedy policy is uniform over ties (at ``w = 0``: uniform).
 
-    Everything that does not depend on the policy (the features of the samples, ``F^T F``,
-    ``F^T r``) is computed once; an iteration costs one ``F^T Phi'_pi`` product, done block by
-    block on the structure ``phi = psi ⊗ e_a`` (``N k (k A)`` flops instead of ``N (k A)^2``),
-    and a solve on the features the data activates (see :func:`_lstd_solve`). Every iterate is
+    Everything that does not depend on the policy (``F^T F``, ``F^T r``, the next-state
+    aggregates of :class:`SampleSystem`; pass ``system`` to reuse one across calls on the same
+    data) is computed once; an iteration costs the greedy policy at the distinct next states,
+    one ``F^T G_pi`` product and a solve on the features the data activates. Every iterate is
     the one :func:`lstdq` computes from the previous greedy policy (a test checks it).
     """
     if len(data) == 0:
         raise ValueError("LSPI needs transitions (D_R is empty)")
-    n_a = phi.n_actions
-    psi_s = phi.psi(data.states).to(torch.float64)
-    psi_next = phi.psi(data.next_states).to(torch.float64)
-    # states (psi columns) the data never touches give all-zero rows and columns: drop them
-    cols = torch.nonzero((psi_s != 0).any(0) | (psi_next != 0).any(0)).squeeze(-1)
-    psi_s, psi_next = psi_s[:, cols], psi_next[:, cols]
-    k = len(cols)
-    f = (psi_s.unsqueeze(-1) * nn_one_hot(data.actions, n_a).unsqueeze(-2)).flatten(-2)
-    active = torch.nonzero((f != 0).any(0) | (psi_next != 0).any(0).repeat_interleave(n_a))
-    active = active.squeeze(-1)
-    fa = f[:, active]
-    gram, b = fa.T @ fa, fa.T @ rewards.to(torch.float64)
-    eye = torch.eye(len(active), dtype=torch.float64, device=f.device)
-    by_action = [torch.nonzero(data.actions == a).squeeze(-1) for a in range(n_a)]
-    w = torch.zeros(phi.dim, dtype=torch.float64, device=data.states.device)
-    full_index = (cols.unsqueeze(-1) * n_a + torch.arange(n_a, device=cols.device)).flatten()
+    from lfd_torch.setpolicy import greedy_policy
+
+    system = SampleSystem.of(data, phi) if system is None else system
+    b = system.ft(rewards)
+    uniq = system.next_states_unique
+    psi_u = phi.psi(uniq).to(torch.float64)  # [U, k]: Q(u, .) = psi(u)^T W
+    w = torch.zeros(phi.dim, dtype=torch.float64, device=b.device)
     result = LSPIResult(w, phi, 0, False)
     for it in range(1, max_iter + 1):
-        probs = result.greedy_probs(data.next_states)  # [N, A]
-        g = (psi_next.unsqueeze(-1) * probs.unsqueeze(-2)).flatten(-2)  # phi(s', pi)
-        # F^T G block by block: row (j, a) only sees the samples that took action a, so the
-        # product costs N k (k A) instead of N (k A)^2
-        cross = torch.zeros(k, n_a, k * n_a, dtype=torch.float64, device=f.device)
-        for a, idx in enumerate(by_action):
-            if len(idx):
-                cross[:, a] = psi_s[idx].T @ g[idx]
-        cross = cross.reshape(k * n_a, k * n_a)[active][:, active]
-        w_new = torch.zeros_like(w)
-        w_new[full_index[active]] = torch.linalg.solve(gram - gamma * cross + ridge * eye, b)
+        q_u = psi_u @ result.w.reshape(phi.psi.dim, phi.n_actions)
+        probs = greedy_policy(q_u.unsqueeze(0)).squeeze(0)  # [U, A]
+        w_new = system.solve(probs, b, gamma, ridge)
         done = float((w_new - result.w).norm()) < tol
         result = LSPIResult(w_new, phi, it, done)
         if done:

@@ -96,16 +96,30 @@ class RBFFeatures(StateFeatures):
         self.sigma = float(sigma)
         self.n_states = coords_t.shape[0]
         self.dim = self.centres.shape[0]
+        # psi of every grid state, computed once when it is small (d=2: 100 x 50, d=3:
+        # 1000 x 500): a state index is then a row lookup, the same numbers as the formula
+        table = None
+        if self.n_states * self.dim <= self.TABLE_LIMIT:
+            table = self._rbf(self.coords)
+        self.register_buffer("_table", table, persistent=False)
+
+    # the largest ``N_S x k`` table kept in memory (entries; 32 MiB of float64)
+    TABLE_LIMIT = 4_194_304
+
+    def _rbf(self, x: Tensor) -> Tensor:
+        sq = ((x.unsqueeze(-2) - self.centres) ** 2).sum(-1)
+        return torch.exp(-sq / self.sigma)
 
     def forward(self, states: Tensor) -> Tensor:
+        if not states.dtype.is_floating_point and self._table is not None:
+            return self._table[states]
         x = states.to(self.coords) if states.dtype.is_floating_point else self.coords[states]
         if x.shape[-1] != self.coords.shape[-1]:
             raise ValueError(
                 f"RBFFeatures expects coordinates of dimension {self.coords.shape[-1]}, "
                 f"got {tuple(states.shape)}"
             )
-        sq = ((x.unsqueeze(-2) - self.centres) ** 2).sum(-1)
-        return torch.exp(-sq / self.sigma)
+        return self._rbf(x)
 
 
 class CoordinateFeatures(StateFeatures):

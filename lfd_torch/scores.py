@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from lfd_torch.features import StateFeatures
+from lfd_torch.features import StateFeatures, TabularFeatures
 from lfd_torch.setpolicy import greedy_policy
 
 __all__ = ["ScoreFunction", "LinearScore", "MLPScore", "BoostedScore", "greedy_policy_of_score"]
@@ -52,6 +52,9 @@ class LinearScore(ScoreFunction):
         self.theta = nn.Parameter(torch.zeros(features.dim, self.n_actions, dtype=dtype))
 
     def forward(self, states: Tensor) -> Tensor:
+        if isinstance(self.features, TabularFeatures) and not states.dtype.is_floating_point:
+            # one-hot(s) @ theta is row s of theta: an index, not an [N, S] product
+            return self.theta[states.long()]
         psi = self.features(states)
         return psi.to(self.theta.dtype) @ self.theta
 

@@ -24,6 +24,7 @@ from torch import Tensor
 from lfd_torch.batch_rl import (
     LSPIResult,
     RewardFeatures,
+    SampleSystem,
     exact_feature_values,
     lspi,
     lstd_mu,
@@ -165,6 +166,8 @@ class LSPISolver:
         self.calls = 0
         self.last: LSPIResult | None = None
         self._all_states = torch.arange(self.n_states, device=data.states.device)
+        # F^T F and the next-state aggregates of D_R: shared by every LSPI and LSTD-mu call
+        self.system = SampleSystem.of(data, phi)
 
     def rewards_at_samples(self, reward: RewardLike) -> Tensor:
         """``r_i = R(s_i, a_i)`` on D_R, ``[N]``."""
@@ -185,6 +188,7 @@ class LSPISolver:
             ridge=self.ridge,
             tol=self.tol,
             max_iter=self.max_iter,
+            system=self.system,
         )
         return self.last.q(self._all_states)
 
@@ -195,6 +199,12 @@ class LSPISolver:
     def feature_expectations(self, policy: Tensor) -> Tensor:
         pi = policy.to(device=self._all_states.device, dtype=torch.float64)
         mu = lstd_mu(
-            self.data, self.phi, self.xi, self.gamma, policy=lambda s: pi[s], ridge=self.mu_ridge
+            self.data,
+            self.phi,
+            self.xi,
+            self.gamma,
+            policy=lambda s: pi[s],
+            ridge=self.mu_ridge,
+            system=self.system,
         )
         return mean_feature_expectation(pi, mu(self._all_states))

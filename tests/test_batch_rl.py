@@ -149,3 +149,39 @@ def test_lspi_equals_the_plain_lstdq_iteration(garnet, basis: str) -> None:
         bound = 10 * torch.linalg.cond(a_mat).item() * 2.2e-16 * step.abs().max().item()
         torch.testing.assert_close(fast.w, step, rtol=0, atol=max(bound, 1e-12))
         prev = fast
+
+
+@pytest.mark.parametrize("basis", ["tabular", "rbf"])
+@pytest.mark.parametrize("n_ne", [3, 200])  # few samples: per-action path; many: aggregated
+def test_sample_system_solves_the_dense_lstd_system(garnet, basis: str, n_ne: int) -> None:
+    """SampleSystem's block-structured F^T F, F^T G_pi and active set give the solution of the
+    dense system (F^T (F - gamma G) + ridge I) x = F^T y over the whole basis, for a policy
+    given state by state and for per-sample next actions."""
+    from lfd_torch.batch_rl import SampleSystem
+    from lfd_torch.data import uniform_policy
+    from lfd_torch.features import RBFFeatures
+
+    d = sample_mdp(garnet.mdp, uniform_policy(100, 5), n_trajectories=n_ne, horizon=5, rng=3)
+    psi = TabularFeatures(100) if basis == "tabular" else RBFFeatures(garnet.coords)
+    phi = StateActionFeatures(psi, 5)
+    system = SampleSystem.of(d, phi)
+    assert system.aggregated == (n_ne == 200)
+    rng = torch.Generator().manual_seed(0)
+    pi = torch.rand(100, 5, generator=rng, dtype=torch.float64)
+    pi = pi / pi.sum(-1, keepdim=True)
+    y = torch.randn(len(d), 3, generator=rng, dtype=torch.float64)
+    f = phi(d.states, d.actions)
+    eye = torch.eye(phi.dim, dtype=torch.float64)
+    for per_sample in (False, True):
+        probs_n = (
+            pi[d.next_states]
+            if not per_sample
+            else torch.nn.functional.one_hot(torch.randint(0, 5, (len(d),), generator=rng), 5).to(
+                torch.float64
+            )
+        )
+        g = phi.expected(d.next_states, probs_n)
+        dense = torch.linalg.solve(f.T @ (f - 0.9 * g) + 0.1 * eye, f.T @ y)
+        probs = probs_n if per_sample else pi[system.next_states_unique]
+        fast = system.solve(probs, system.ft(y), 0.9, 0.1, per_sample=per_sample)
+        torch.testing.assert_close(fast, dense, rtol=1e-9, atol=1e-11)

@@ -54,6 +54,22 @@ def test_rbf_values_by_hand() -> None:
     torch.testing.assert_close(psi(torch.tensor([[0.0, 1.0]])), psi(torch.tensor([s])))
 
 
+def test_rbf_table_lookup_equals_the_formula(monkeypatch) -> None:
+    """Small grids keep psi of every state as a table; an index is then a row lookup, and must
+    give exactly what the formula gives (a basis too large for the table computes it)."""
+    coords = grid(10, 2)
+    idx = torch.tensor([0, 17, 99, 17])
+    cached = RBFFeatures(coords)
+    assert cached._table is not None
+    monkeypatch.setattr(RBFFeatures, "TABLE_LIMIT", 0)
+    direct = RBFFeatures(coords)
+    assert direct._table is None
+    assert torch.equal(cached(idx), direct(idx))
+    assert torch.equal(
+        cached(idx), direct(torch.as_tensor(coords[idx.numpy()], dtype=torch.float64))
+    )
+
+
 def test_state_action_kronecker_layout() -> None:
     psi = CoordinateFeatures(np.array([[2, 3], [5, 7]]))
     phi = StateActionFeatures(psi, n_actions=3)

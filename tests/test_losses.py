@@ -112,3 +112,24 @@ def test_state_only_penalty_by_hand() -> None:
 def test_expected_accuracy_counts_ties_fractionally() -> None:
     scores = torch.tensor([[1.0, 1.0], [2.0, 0.0], [0.0, 3.0]])
     assert L.expected_accuracy(scores, torch.tensor([0, 0, 0])) == pytest.approx((0.5 + 1 + 0) / 3)
+
+
+def test_tabular_linear_score_lookup_equals_the_one_hot_product() -> None:
+    """A tabular LinearScore reads row s of theta; it must equal one-hot(s) @ theta, in value and
+    in gradient (the feature product is what the class documents)."""
+    psi = TabularFeatures(6)
+    score = LinearScore(psi, 3)
+    with torch.no_grad():
+        score.theta.copy_(
+            torch.randn(6, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+        )
+    s = torch.tensor([0, 5, 2, 5])
+    weights = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+    out = score(s)
+    (out @ weights).sum().backward()
+    grad_lookup = score.theta.grad.clone()
+    score.theta.grad = None
+    ref = psi(s) @ score.theta
+    (ref @ weights).sum().backward()
+    assert torch.equal(out, ref)
+    assert torch.equal(grad_lookup, score.theta.grad)
