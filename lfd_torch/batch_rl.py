@@ -74,6 +74,21 @@ def _lstd_solve(f: Tensor, f_next: Tensor, gamma: float, y: Tensor, ridge: float
     return out
 
 
+@dataclass
+class _Woodbury:
+    """Factors of :meth:`SampleSystem.woodbury`: ``chol`` of the blocks of D ``[A, k, k]``,
+    ``y = D^{-1} M`` ``[A, k, U]``, ``z[a, u, v] = psi(u)^T y[a, :, v]`` ``[A, U, U]``."""
+
+    chol: Tensor
+    y: Tensor
+    z: Tensor
+
+    def lhs(self, probs: Tensor, gamma: float) -> Tensor:
+        """``I - gamma G_pi Y``, ``[U, U]``, for ``pi(.|u)`` ``[U, A]``."""
+        k_mat = torch.einsum("ua,auv->uv", probs, self.z)
+        return torch.eye(len(k_mat), dtype=k_mat.dtype, device=k_mat.device) - gamma * k_mat
+
+
 class SampleSystem:
     """The policy-independent parts of LSTD on one data set, for ``phi = psi ⊗ e_a``.
 
@@ -119,17 +134,20 @@ class SampleSystem:
         at_sample[nz[:, 1], actions[nz[:, 0]]] = True
         self.active = torch.nonzero(at_sample.flatten()).squeeze(-1)
         self.by_action = [torch.nonzero(actions == a).squeeze(-1) for a in range(n_a)]
+        # F^T F is block diagonal: block a = sum over the samples that took a of psi psi^T
+        self.gram_blocks = torch.stack(
+            [self.psi_s[idx].T @ self.psi_s[idx] for idx in self.by_action]
+        )  # [A, k, k]
         gram = torch.zeros(k, n_a, k, n_a, dtype=torch.float64, device=dev)
-        for a, idx in enumerate(self.by_action):
-            x = self.psi_s[idx]
-            gram[:, a, :, a] = x.T @ x
+        for a in range(n_a):
+            gram[:, a, :, a] = self.gram_blocks[a]
         self.gram = gram.reshape(k * n_a, k * n_a)[self.active][:, self.active]
         n_u = len(uniq)
         self.aggregated = n_a * n_u < len(states)
-        if self.aggregated:
-            h = torch.zeros(n_a * n_u, k, dtype=torch.float64, device=dev)
-            h.index_add_(0, actions * n_u + inv, self.psi_s)
-            self.h = h.reshape(n_a, n_u, k)
+        h = torch.zeros(n_a * n_u, k, dtype=torch.float64, device=dev)
+        h.index_add_(0, actions * n_u + inv, self.psi_s)
+        self.h = h.reshape(n_a, n_u, k)
+        self._woodbury: dict[float, _Woodbury] = {}
         # index of restricted feature (j, a) in the full basis
         full = self.cols.unsqueeze(-1) * n_a + torch.arange(n_a, device=dev)
         self.full_index = full.flatten()[self.active]
@@ -168,6 +186,58 @@ class SampleSystem:
                     cross[:, a] = self.psi_s[idx].T @ g[idx]
         return cross.reshape(k * n_a, k * n_a)[self.active][:, self.active]
 
+    @property
+    def low_rank(self) -> bool:
+        """Whether the state-wise solves go through Woodbury (fewer distinct next states than
+        features: ``U < k A``)."""
+        return len(self.next_states_unique) < self.k * self.n_a
+
+    def woodbury(self, ridge: float) -> _Woodbury:
+        """The policy-independent factors of ``(D - gamma M G_pi)^{-1}`` for one ridge.
+
+        ``F^T F + ridge I = D`` is block diagonal (one ``k x k`` block per action) and
+        ``F^T G_pi = M G_pi`` with ``M[(j, a), u] = H[a, u, j]`` and ``G_pi[u, (j, a')] =
+        psi_j(u) pi(a'|u)``: a rank-``U`` product. By the Woodbury identity
+
+            (D - gamma M G)^{-1} = D^{-1} + gamma Y (I - gamma G Y)^{-1} G D^{-1},  Y = D^{-1} M,
+
+        and ``G Y = sum_a' pi(a'|u) Z[a', u, v]`` with ``Z[a, u, v] = psi(u)^T Y[a, :, v]``. Y and
+        Z are computed once per data set and ridge; a policy then costs an ``A U^2`` sum and one
+        ``U x U`` solve instead of a ``(k A)^2`` product and a ``k A`` solve.
+        """
+        if ridge not in self._woodbury:
+            eye = torch.eye(self.k, dtype=torch.float64, device=self.h.device)
+            chol = torch.linalg.cholesky(self.gram_blocks + ridge * eye)  # [A, k, k]
+            y = torch.cholesky_solve(self.h.transpose(1, 2), chol)  # [A, k, U] = D^{-1} M
+            z = torch.einsum("uj,ajv->auv", self.psi_u, y)  # [A, U, U]
+            self._woodbury[ridge] = _Woodbury(chol, y, z)
+        return self._woodbury[ridge]
+
+    def ft_blocks(self, y: Tensor) -> Tensor:
+        """``F^T Y`` by action block, ``[A, k, *Y.shape[1:]]`` (every restricted feature)."""
+        y = y.to(torch.float64)
+        return torch.stack(
+            [torch.tensordot(self.psi_s[idx], y[idx], dims=([0], [0])) for idx in self.by_action]
+        )
+
+    def to_full(self, blocks: Tensor) -> Tensor:
+        """``[A, k, ...]`` blocks to the full basis ``[psi.dim * A, ...]`` (index ``j A + a``)."""
+        out = torch.zeros(
+            self.phi.psi.dim, self.n_a, *blocks.shape[2:], dtype=blocks.dtype, device=blocks.device
+        )
+        out[self.cols] = blocks.transpose(0, 1)
+        return out.reshape(self.phi.dim, *blocks.shape[2:])
+
+    def solve_low_rank(self, probs: Tensor, y: Tensor, gamma: float, ridge: float) -> Tensor:
+        """:meth:`solve` through :meth:`woodbury`, for ``pi(.|u)`` at the distinct next states;
+        ``y`` are the per-sample targets ``[N, m]``; the result is in the full basis."""
+        wb = self.woodbury(ridge)
+        c = torch.cholesky_solve(self.ft_blocks(y), wb.chol)  # [A, k, m] = D^{-1} F^T Y
+        p = probs.to(torch.float64)
+        qc = torch.einsum("uj,ajm->uam", self.psi_u, c)
+        x = torch.linalg.solve(wb.lhs(p, gamma), torch.einsum("ua,uam->um", p, qc))
+        return self.to_full(c + gamma * torch.einsum("ajv,vm->ajm", wb.y, x))
+
     def solve(
         self, probs: Tensor, rhs: Tensor, gamma: float, ridge: float, *, per_sample: bool = False
     ) -> Tensor:
@@ -202,8 +272,10 @@ def lstd_mu(
     if policy is not None:
         system = SampleSystem.of(data, phi) if system is None else system
         probs = policy(system.next_states_unique).to(torch.float64)  # [U, A]
-        y = system.ft(xi(data.states, data.actions))
-        return LinearFeatureExpectations(system.solve(probs, y, gamma, ridge), phi)
+        y = xi(data.states, data.actions).to(torch.float64)
+        if system.low_rank:
+            return LinearFeatureExpectations(system.solve_low_rank(probs, y, gamma, ridge), phi)
+        return LinearFeatureExpectations(system.solve(probs, system.ft(y), gamma, ridge), phi)
     nxt = data.next_actions()
     keep = nxt.valid
     if not bool(keep.any()):
@@ -352,15 +424,32 @@ def lspi(
     from lfd_torch.setpolicy import greedy_policy
 
     system = SampleSystem.of(data, phi) if system is None else system
-    b = system.ft(rewards)
-    uniq = system.next_states_unique
-    psi_u = phi.psi(uniq).to(torch.float64)  # [U, k]: Q(u, .) = psi(u)^T W
-    w = torch.zeros(phi.dim, dtype=torch.float64, device=b.device)
+    psi_u = system.psi_u  # [U, k] on the restricted columns: Q(u, .) = psi(u)^T W
+    n_a = phi.n_actions
+    w = torch.zeros(phi.dim, dtype=torch.float64, device=psi_u.device)
     result = LSPIResult(w, phi, 0, False)
+    q_u = torch.zeros(len(psi_u), n_a, dtype=torch.float64, device=psi_u.device)
+    if system.low_rank:
+        # Woodbury (SampleSystem.woodbury): w = c + gamma Y x, x solves (I - gamma G_pi Y) x =
+        # G_pi c; everything but the U x U system is computed once per call
+        wb = system.woodbury(ridge)
+        c = torch.cholesky_solve(system.ft_blocks(rewards.unsqueeze(-1)), wb.chol)[..., 0]
+        qc = psi_u @ c.T  # [U, A]: Q of c at the distinct next states
+        for it in range(1, max_iter + 1):
+            probs = greedy_policy(q_u.unsqueeze(0)).squeeze(0)  # [U, A]
+            x = torch.linalg.solve(wb.lhs(probs, gamma), (probs * qc).sum(-1))
+            q_u = qc + gamma * torch.einsum("auv,v->ua", wb.z, x)
+            w_new = system.to_full(c + gamma * torch.einsum("ajv,v->aj", wb.y, x))
+            done = float((w_new - result.w).norm()) < tol
+            result = LSPIResult(w_new, phi, it, done)
+            if done:
+                break
+        return result
+    b = system.ft(rewards)
     for it in range(1, max_iter + 1):
-        q_u = psi_u @ result.w.reshape(phi.psi.dim, phi.n_actions)
         probs = greedy_policy(q_u.unsqueeze(0)).squeeze(0)  # [U, A]
         w_new = system.solve(probs, b, gamma, ridge)
+        q_u = psi_u @ w_new.reshape(phi.psi.dim, n_a)[system.cols]
         done = float((w_new - result.w).norm()) < tol
         result = LSPIResult(w_new, phi, it, done)
         if done:

@@ -122,11 +122,16 @@ def test_on_policy_lstd_needs_two_step_trajectories() -> None:
         lstd_mu(d, StateActionFeatures(psi, 1), _state_xi(psi), 0.9)
 
 
+@pytest.mark.parametrize("route", ["woodbury", "direct"])
 @pytest.mark.parametrize("basis", ["tabular", "rbf"])
-def test_lspi_equals_the_plain_lstdq_iteration(garnet, basis: str) -> None:
-    """lspi reuses F^T F and the active set across iterations: it must give the iterates of
-    LSTDQ + greedy improvement computed from scratch."""
-    from lfd_torch.batch_rl import LSPIResult, lspi, lstdq
+def test_lspi_equals_the_plain_lstdq_iteration(garnet, basis: str, route: str, monkeypatch) -> None:
+    """lspi reuses F^T F, the next-state aggregates and (Woodbury route) the low-rank factors
+    across iterations: it must give the iterates of LSTDQ + greedy improvement computed from
+    scratch."""
+    from lfd_torch.batch_rl import LSPIResult, SampleSystem, lspi, lstdq
+
+    if route == "direct":
+        monkeypatch.setattr(SampleSystem, "low_rank", property(lambda self: False))
     from lfd_torch.data import uniform_policy
     from lfd_torch.features import RBFFeatures
 
@@ -185,3 +190,8 @@ def test_sample_system_solves_the_dense_lstd_system(garnet, basis: str, n_ne: in
         probs = probs_n if per_sample else pi[system.next_states_unique]
         fast = system.solve(probs, system.ft(y), 0.9, 0.1, per_sample=per_sample)
         torch.testing.assert_close(fast, dense, rtol=1e-9, atol=1e-11)
+        if not per_sample:
+            # the Woodbury route (rank U of the distinct next states) solves the same system
+            assert system.low_rank
+            low = system.solve_low_rank(probs, y, 0.9, 0.1)
+            torch.testing.assert_close(low, dense, rtol=1e-9, atol=1e-11)
