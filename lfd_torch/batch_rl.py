@@ -32,6 +32,7 @@ __all__ = [
     "monte_carlo_mu",
     "exact_feature_expectations",
     "exact_feature_values",
+    "exact_mean_feature_values",
     "SampleSystem",
     "LSPIResult",
     "lstdq",
@@ -54,6 +55,11 @@ class LinearFeatureExpectations:
         if actions is None:
             return self.phi.contract(states, self.omega)
         return self.phi(states, actions).to(self.omega.dtype) @ self.omega
+
+    def dot(self, states: Tensor, theta: Tensor) -> Tensor:
+        """``theta^T mu(s, a)`` for every action, ``[N, A]``, as ``phi(s, a)^T (Omega theta)``:
+        one ``[p, k]`` product instead of the ``[N, A, k]`` tensor (differentiable in theta)."""
+        return self.phi.contract(states, self.omega.to(theta.dtype) @ theta)
 
 
 def _lstd_solve(f: Tensor, f_next: Tensor, gamma: float, y: Tensor, ridge: float) -> Tensor:
@@ -346,6 +352,30 @@ def exact_feature_values(
         if step <= bound:
             break
     return v
+
+
+def exact_mean_feature_values(
+    mdp: TabularMDP, policy: Tensor, xi_table: Tensor, *, dense: Tensor | None = None
+) -> Tensor:
+    """``mu^pi(rho) = mean_s V^pi_xi(s)``, ``[k]`` (rho uniform), without the ``[S, k]`` table.
+
+    ``mean_s V = (1/S) 1^T (I - gamma P_pi)^{-1} xi_pi = y^T xi_pi`` with the adjoint system
+    ``(I - gamma P_pi)^T y = 1/S``: one right-hand side instead of k (the d=3 tabular basis has
+    k = 1,000). Models above 4096 states average :func:`exact_feature_values`.
+    """
+    if mdp.batch_shape:
+        raise ValueError("exact feature expectations take one MDP; loop over the batch")
+    s = mdp.n_states
+    if s > 4096:
+        return exact_feature_values(mdp, policy, xi_table, dense=dense).mean(0)
+    pi = policy.to(torch.float64)
+    xi_pi = torch.einsum("sa,sak->sk", pi, xi_table.to(torch.float64))  # [S, k]
+    p = mdp.dense_transitions() if dense is None else dense
+    p_pi = torch.einsum("sa,sat->st", pi, p)
+    eye = torch.eye(s, dtype=torch.float64, device=p_pi.device)
+    rho = torch.full((s, 1), 1.0 / s, dtype=torch.float64, device=p_pi.device)
+    y = torch.linalg.solve((eye - float(mdp.gamma) * p_pi).T, rho)
+    return (y.T @ xi_pi).squeeze(0)
 
 
 def exact_feature_expectations(

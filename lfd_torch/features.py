@@ -174,9 +174,12 @@ class StateActionFeatures(nn.Module):
 
     def contract(self, states: Tensor, weight: Tensor) -> Tensor:
         """``phi(s, a)^T W`` for every action, ``[N, A, *W.shape[1:]]``, as ``psi(s)^T W_a``:
-        the cost of one ``[N, k] x [k, ...]`` product instead of ``[N, A, k * A]``."""
-        f = self.psi(states).to(weight.dtype)
+        the cost of one ``[N, k] x [k, ...]`` product instead of ``[N, A, k * A]`` (for a
+        tabular psi, one-hot rows: a row lookup)."""
         w = weight.reshape(self.psi.dim, self.n_actions, *weight.shape[1:])
+        if isinstance(self.psi, TabularFeatures) and not states.dtype.is_floating_point:
+            return w[states.long()]
+        f = self.psi(states).to(weight.dtype)
         return torch.einsum("nk,ka...->na...", f, w)
 
     def forward(self, states: Tensor, actions: Tensor | None = None) -> Tensor:

@@ -538,8 +538,13 @@ def policy_iteration(
     tol: float = 1e-11,
     loose_tol: float = 1e-6,
     max_iter: int = 1_000,
+    init: Tensor | None = None,
 ) -> Solution:
     """Howard's policy iteration, batched: exact evaluation, greedy improvement.
+
+    ``init`` (actions ``[*batch, S]``, default all 0) is the first policy: the result does not
+    depend on it (Q* is unique), only the number of iterations does, so a caller solving a
+    sequence of close rewards passes the previous solution's ``policy.argmax(-1)``.
 
     An action is switched only when it beats the current one by more than the SPEC greedy
     tolerance, so floating-point ties cannot make it cycle. While the policy still changes, the
@@ -552,7 +557,12 @@ def policy_iteration(
     r = mdp.reward_or(reward).to(torch.float64)
     s, a = mdp.n_states, mdp.n_actions
     batch = r.shape[:-2]
-    act = torch.zeros(batch + (s,), dtype=torch.int64, device=r.device)
+    if init is None:
+        act = torch.zeros(batch + (s,), dtype=torch.int64, device=r.device)
+    else:
+        act = init.to(device=r.device, dtype=torch.int64).expand(batch + (s,)).clone()
+        if bool(((act < 0) | (act >= a)).any()):
+            raise ValueError(f"init must hold actions in [0, {a}), got {init.min()}..{init.max()}")
     v: Tensor | None = None
     eval_tol = max(tol, loose_tol)
     for it in range(1, max_iter + 1):

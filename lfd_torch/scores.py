@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -156,11 +157,13 @@ class BoostedScore(ScoreFunction):
         n = states.shape[0]
         out = torch.zeros(n * self.n_actions, dtype=torch.float64)
         if self.n_used:
-            x = self.design(states.cpu()).numpy()
+            # float32, the dtype scikit-learn trees cast their input to: checks skipped
+            x = self.design(states.cpu()).numpy().astype(np.float32)
             for tree, step in zip(
                 self.trees[: self.n_used], self.steps[: self.n_used], strict=True
             ):
-                out += step * torch.as_tensor(tree.predict(x))  # type: ignore[attr-defined]
+                pred = tree.predict(x, check_input=False)  # type: ignore[attr-defined]
+                out += step * torch.as_tensor(pred)
         return out.reshape(n, self.n_actions).to(states.device)
 
     def table(self, n_states: int) -> Tensor:

@@ -25,7 +25,7 @@ from lfd_torch.batch_rl import (
     LSPIResult,
     RewardFeatures,
     SampleSystem,
-    exact_feature_values,
+    exact_mean_feature_values,
     lspi,
     lstd_mu,
 )
@@ -107,10 +107,15 @@ class ExactSolver:
         self.calls = 0
         # the dense kernel, built once, serves every exact evaluation of the run
         self._dense = mdp.dense_transitions() if mdp.n_states <= 4096 else None
+        self._last_actions: Tensor | None = None
 
     def q(self, reward: RewardLike) -> Tensor:
         table = _reward_table(reward, self.n_states, self.n_actions, self.mdp.device)
-        return solve(self.mdp, table).q
+        # policy iteration from the last solution: the same Q* (it does not depend on the
+        # start), in fewer iterations when the rewards of successive calls are close
+        sol = solve(self.mdp, table, init=self._last_actions)
+        self._last_actions = sol.policy.argmax(-1)
+        return sol.q
 
     def solve(self, reward: RewardLike) -> Tensor:
         self.calls += 1
@@ -118,7 +123,7 @@ class ExactSolver:
 
     def feature_expectations(self, policy: Tensor) -> Tensor:
         # mu^pi(rho) = mean_s sum_a pi(a|s) mu^pi(s, a) = mean_s V^pi_xi(s): no [S, A, k] needed
-        return exact_feature_values(self.mdp, policy, self.xi_table, dense=self._dense).mean(0)
+        return exact_mean_feature_values(self.mdp, policy, self.xi_table, dense=self._dense)
 
 
 class LSPISolver:

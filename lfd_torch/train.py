@@ -275,8 +275,12 @@ def _tree_input(problem: Problem) -> StateFeatures:
     return CoordinateFeatures(np.arange(problem.n_states)[:, None])
 
 
-def make_trainer(cfg: TrainConfig, problem: Problem, logger: RunLogger) -> Any:
-    """The learner ``cfg`` names, wired to the run's basis, logger, seed and device."""
+def make_trainer(
+    cfg: TrainConfig, problem: Problem, logger: RunLogger, step1: Any | None = None
+) -> Any:
+    """The learner ``cfg`` names, wired to the run's basis, logger, seed and device. ``step1``
+    is a fitted :class:`~trainers.base.FitResult` on the same data to build on instead of
+    refitting it: CSI's step 1, or linear RCAL's Classif warm start."""
     import trainers as T
 
     common: dict[str, Any] = {
@@ -324,7 +328,8 @@ def make_trainer(cfg: TrainConfig, problem: Problem, logger: RunLogger) -> Any:
         score = make_score(cfg, make_features(cfg, problem), problem.n_actions)
         if kind == "classif":
             return T.ClassifTrainer(score=score, **optim, **common)
-        return T.RCALTrainer(score=score, lam=cfg.lam, **optim, **common)
+        warm = step1 if cfg.algo == "rcal" else None
+        return T.RCALTrainer(score=score, lam=cfg.lam, warm_start=warm, **optim, **common)
 
     if cfg.algo in ("classif", "rcal"):
         return score_learner(cfg.algo)
@@ -338,6 +343,7 @@ def make_trainer(cfg: TrainConfig, problem: Problem, logger: RunLogger) -> Any:
         head=head,
         features=head_input,
         heuristic=cfg.csi_heuristic,
+        step1=step1 if cfg.algo == "csi" else None,
         **common,
     )
 
@@ -390,6 +396,7 @@ def fit_problem(
     problem: Problem,
     logger: RunLogger | None = None,
     evaluator: Evaluator | None = None,
+    step1: Any | None = None,
 ) -> tuple[Any, dict[str, Any]]:
     """Train the learner ``cfg`` names on ``problem`` and score it: ``(FitResult, metrics)``.
 
@@ -398,7 +405,7 @@ def fit_problem(
     returns. The experiment runner calls this once per algorithm on one shared problem.
     """
     logger = logger or RunLogger(None)
-    trainer = make_trainer(cfg, problem, logger)
+    trainer = make_trainer(cfg, problem, logger, step1=step1)
     from trainers import Batch
 
     batch = Batch(

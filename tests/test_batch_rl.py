@@ -35,6 +35,20 @@ def test_exact_feature_expectations_are_q_functions_of_each_feature(
         torch.testing.assert_close(mu[..., j], q_pi(mdp, pi, xi[..., j]), rtol=0, atol=1e-10)
 
 
+def test_mean_feature_values_by_the_adjoint_equal_the_mean_of_q_pi(
+    rng: np.random.Generator,
+) -> None:
+    # mu^pi(rho) = mean_s sum_a pi(a|s) Q^pi_{xi_j}(s, a), feature by feature (rho uniform)
+    from lfd_torch.batch_rl import exact_mean_feature_values
+
+    mdp = random_mdp(rng, 15, 3, 2)
+    pi = torch.as_tensor(rng.dirichlet(np.ones(3), size=15))
+    xi = torch.as_tensor(rng.normal(size=(15, 3, 4)))
+    got = exact_mean_feature_values(mdp, pi, xi)
+    want = torch.stack([(pi * q_pi(mdp, pi, xi[..., j])).sum(-1).mean() for j in range(4)])
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-10)
+
+
 def test_lstd_mu_converges_to_the_exact_expert_feature_expectations(garnet) -> None:
     psi = TabularFeatures(100)
     phi = StateActionFeatures(psi, 5)

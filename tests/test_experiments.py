@@ -180,3 +180,40 @@ def test_report_writes_summary_figures_claims_and_tensorboard(tmp_path: Path) ->
     rows = records(store.path)
     mean_5 = np.mean([r["T"] for r in rows if r["algo"] == "SCIRL" and r["H_E"] == 5])
     assert points[0].value == pytest.approx(mean_5, rel=1e-6)
+
+
+@pytest.mark.parametrize("figure", [7, 8])  # with the model and without
+@pytest.mark.parametrize(
+    ("base_algo", "user", "fitter"),
+    [("RCAL", "CSI", "BoostedRCALTrainer"), ("Classif", "RCAL-linear", "ClassifTrainer")],
+)
+def test_a_learner_reusing_a_fit_of_its_unit_equals_one_fitting_its_own(
+    figure: int, base_algo: str, user: str, fitter: str, monkeypatch
+) -> None:
+    """In a unit CSI takes the score function of the RCAL run on the same data (SPEC section
+    8) and linear RCAL the Classif run it starts from: the shared fit runs once per data set,
+    and the records must be those of a learner that runs it itself, with seconds that count
+    the fit it reused."""
+    import trainers
+    from lfd_torch.experiments.runner import Unit, run_unit
+
+    fits = []
+    cls = getattr(trainers, fitter)
+    original = cls.fit
+    monkeypatch.setattr(
+        cls, "fit", lambda self, *a, **k: fits.append(type(self)) or original(self, *a, **k)
+    )
+    base = {**TINY.to_json(), "figures": (figure,), "h_grid": (5, 10), "boost_steps": 8}
+    both = run_unit(Sweep(**{**base, "algorithms": (base_algo, user)}), Unit(figure, 0, 1), "x")
+    assert fits.count(cls) == 2  # one shared fit per H_E, not two
+    alone = run_unit(Sweep(**{**base, "algorithms": (user,)}), Unit(figure, 0, 1), "x")
+    reused = [r for r in both if r["algo"] == user]
+    assert len(reused) == len(alone) == 2
+    for r, a in zip(reused, alone, strict=True):
+        assert (r["T"], r["T_policy"], r["H_E"]) == (a["T"], a["T_policy"], a["H_E"])
+    for h in (5, 10):
+        first = next(r for r in both if r["algo"] == base_algo and r["H_E"] == h)
+        second = next(r for r in reused if r["H_E"] == h)
+        assert second["seconds"] > first["seconds"]
+        if user == "CSI" and figure == 7:  # Theorem 2: J*'s optimal policy is RCAL's own
+            assert second["T"] == pytest.approx(first["T"], abs=1e-9)

@@ -203,3 +203,19 @@ def test_bad_gamma_is_rejected(rng: np.random.Generator) -> None:
     base = random_mdp(rng, 5, 2, 2)
     with pytest.raises(ValueError, match=r"gamma must lie in \[0, 1\)"):
         TabularMDP(base.next_states, base.probs, base.reward, 1.0)
+
+
+def test_policy_iteration_from_any_start_reaches_the_same_q_star(rng: np.random.Generator) -> None:
+    """Q* is unique: a warm start changes the number of sweeps, never the answer; starting
+    from the optimal policy only confirms it; an action out of range is refused."""
+    mdp = random_mdp(rng, 40, 4, 3)
+    cold = M.policy_iteration(mdp)
+    start = torch.as_tensor(rng.integers(0, 4, size=40))
+    warm = M.policy_iteration(mdp, init=start)
+    torch.testing.assert_close(warm.q, cold.q, rtol=0, atol=1e-9)
+    assert torch.equal(warm.policy, cold.policy)
+    again = M.policy_iteration(mdp, init=cold.policy.argmax(-1))
+    torch.testing.assert_close(again.q, cold.q, rtol=0, atol=1e-9)
+    assert again.iterations <= 2 < cold.iterations
+    with pytest.raises(ValueError, match="actions in"):
+        M.policy_iteration(mdp, init=torch.full((40,), 4))

@@ -14,7 +14,6 @@ and :class:`~lfd_torch.data.Transitions`, never a Garnet.
 
 from __future__ import annotations
 
-import copy
 import math
 import sys
 import time
@@ -277,7 +276,7 @@ class Trainer:
         step_offset: int,
     ) -> None:
         opt = self._make_optimizer(params)
-        best_loss, best_state, since_best = math.inf, copy.deepcopy(score.state_dict()), 0
+        best_loss, best_state, since_best = math.inf, _snapshot(score), 0
         show = self.progress if self.progress is not None else sys.stderr.isatty()
         bar = tqdm(range(self.steps), desc=self.name, disable=not show, leave=False)
         for t in bar:
@@ -292,13 +291,13 @@ class Trainer:
             value = total.item()
             # the objective at the current iterate is known before the step: keep the best
             if _improves(value, best_loss):
-                best_loss, best_state, since_best = value, copy.deepcopy(score.state_dict()), 0
+                best_loss, best_state, since_best = value, _snapshot(score), 0
             else:
                 since_best += 1
-            grad_norm = math.sqrt(
-                sum(float((p.grad.double() ** 2).sum()) for p in params if p.grad is not None)
-            )
             if t % self.log_every == 0 or t == self.steps - 1:
+                grad_norm = math.sqrt(
+                    sum(float((p.grad.double() ** 2).sum()) for p in params if p.grad is not None)
+                )
                 row = {
                     "step": float(step_offset + t),
                     "loss/total": value,
@@ -325,9 +324,14 @@ class Trainer:
             with torch.no_grad():
                 value = self.objective(score, batch, mdp)[0].item()
             if _improves(value, best_loss):
-                best_loss, best_state = value, copy.deepcopy(score.state_dict())
+                best_loss, best_state = value, _snapshot(score)
         bar.close()
         score.load_state_dict(best_state)
+
+
+def _snapshot(module: nn.Module) -> dict[str, Tensor]:
+    """A copy of ``module``'s state (the best iterate), cheaper than ``deepcopy``."""
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
 
 
 def _improves(value: float, best: float) -> bool:

@@ -144,6 +144,10 @@ class CSITrainer(Trainer):
             :class:`RegressionHead` instance.
         features: the head's input basis (ridge: the run's basis; tree: coordinates).
         heuristic: add the authors' non-expert-action samples (on by default).
+        step1: a step-1 result already fitted on the same data (e.g. the RCAL run of the same
+            sweep unit, SPEC section 8: "CSI reuses that score function"); ``score_trainer`` is
+            then not run, and this fit's ``seconds`` do not include step 1 (``step1_seconds``
+            in the metrics says what it cost).
         **kwargs: the :class:`~trainers.base.Trainer` options (seed, device, logger, ...).
     """
 
@@ -157,6 +161,7 @@ class CSITrainer(Trainer):
         features: StateFeatures | None = None,
         heuristic: bool = True,
         head_kwargs: dict | None = None,
+        step1: FitResult | None = None,
         **kwargs: object,
     ) -> None:
         super().__init__(steps=0, **kwargs)  # type: ignore[arg-type]
@@ -169,10 +174,13 @@ class CSITrainer(Trainer):
         self.features = features
         self.heuristic = heuristic
         self.head_kwargs = dict(head_kwargs or {})
+        self.step1 = step1
+        if step1 is not None and step1.score is None:
+            raise ValueError("step1 must be a fitted result with a score function")
 
     def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module | None:
         # step 1: imitation; its score function is frozen for step 2
-        step1 = self.score_trainer.fit(batch, mdp=mdp)
+        step1 = self.step1 if self.step1 is not None else self.score_trainer.fit(batch, mdp=mdp)
         self.step1_metrics = step1.metrics
         return step1.score
 

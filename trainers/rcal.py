@@ -9,6 +9,7 @@ not convex, so RCAL starts from the Classif solution (Section IV-C).
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 
@@ -20,7 +21,7 @@ from torch import Tensor, nn
 from lfd_torch.features import StateFeatures
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import BoostedScore, ScoreFunction
-from trainers.base import Batch, _improves
+from trainers.base import Batch, FitResult, _improves
 from trainers.classif import ClassifTrainer
 from trainers.constraints import L1Sparsity, RewardConstraint
 
@@ -34,6 +35,9 @@ class RCALTrainer(ClassifTrainer):
         lam: RCAL's lambda (paper: 0.1).
         classif_steps: steps of the Classif warm start (default: ``steps``).
         extra_constraints: further ``(constraint, weight)`` pairs, e.g. a user's own.
+        warm_start: a Classif fit on the same data with the same settings (e.g. the Classif run
+            of the same sweep unit): its score function is copied and the warm start is not
+            rerun (this fit's ``seconds`` then leave it out).
         **kwargs: the :class:`~trainers.base.Trainer` options.
 
     With ``lam = 0`` and no extra constraint, RCAL's criterion is Classif's: the Classif solution
@@ -48,10 +52,14 @@ class RCALTrainer(ClassifTrainer):
         lam: float = 0.1,
         classif_steps: int | None = None,
         extra_constraints: Sequence[tuple[RewardConstraint, float]] = (),
+        warm_start: FitResult | None = None,
         **kwargs: object,
     ) -> None:
         if lam < 0:
             raise ValueError(f"lam must be >= 0, got {lam}")
+        if warm_start is not None and warm_start.score is None:
+            raise ValueError("warm_start must be a fitted result with a score function")
+        self.warm_start = warm_start
         constraints = [(L1Sparsity(), lam), *extra_constraints]
         super().__init__(constraints=constraints, **kwargs)  # type: ignore[arg-type]
         self.lam = lam
@@ -60,6 +68,9 @@ class RCALTrainer(ClassifTrainer):
             self.steps = 0  # the criterion is Classif's: its solution is RCAL's
 
     def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module:
+        self.log_offset = self.classif_steps  # RCAL's own steps follow Classif's in TensorBoard
+        if self.warm_start is not None:
+            return copy.deepcopy(self.warm_start.score)
         warm = ClassifTrainer(
             score=super().build_score(batch, mdp),
             steps=self.classif_steps,
@@ -75,7 +86,6 @@ class RCALTrainer(ClassifTrainer):
         )
         score = warm.fit(batch, mdp=mdp).score
         assert score is not None
-        self.log_offset = self.classif_steps  # RCAL's own steps follow Classif's in TensorBoard
         return score
 
 
@@ -148,7 +158,9 @@ class BoostedRCALTrainer(ClassifTrainer):
         position = torch.full((batch.n_states,), -1, dtype=torch.long)
         position[points] = torch.arange(len(points))
         score = BoostedScore(self.features, batch.n_actions)
-        design = score.design(points).numpy()
+        # scikit-learn trees split on float32 inputs (they cast whatever they get): cast once
+        # here and skip their per-call input checks (same trees, same predictions)
+        design = score.design(points).numpy().astype(np.float32)
         preds: list[Tensor] = []
         self._boost(score, design, preds, position, batch, mdp, self.classif_steps, False, 0)
         if any(w != 0 for _, w in self.constraints):
@@ -209,8 +221,8 @@ class BoostedRCALTrainer(ClassifTrainer):
                 break
             target = (-grad / rms).reshape(-1).numpy()
             tree = DecisionTreeRegressor(max_depth=self.max_depth, random_state=self.seed)
-            tree.fit(design, target)
-            pred = torch.as_tensor(tree.predict(design)).reshape(shape)
+            tree.fit(design, target, check_input=False)
+            pred = torch.as_tensor(tree.predict(design, check_input=False)).reshape(shape)
             step = self.step_scale / (t + 1)
             del preds[score.n_used :]
             score.add(tree, step)

@@ -54,6 +54,8 @@ class SCIRLScore(ScoreFunction):
         self.theta = nn.Parameter(torch.zeros(dim, dtype=torch.float64))
 
     def forward(self, states: Tensor) -> Tensor:
+        if hasattr(self.mu, "dot"):  # LSTD-mu: theta^T Omega^T phi, without [N, A, k]
+            return self.mu.dot(states, self.theta)
         return self.mu(states).to(torch.float64) @ self.theta
 
 

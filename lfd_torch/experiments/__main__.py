@@ -53,6 +53,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="discard results of a different sweep")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--no-report", action="store_true", help="skip summary, figures and claims")
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing: write summary, figures and claims from the records already in OUT "
+        "(e.g. of a sweep still running or interrupted)",
+    )
     return p
 
 
@@ -82,6 +88,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     out = Path(args.out or f"runs/bridging-{args.preset}")
+    if args.report_only:
+        from lfd_torch.experiments.aggregate import write_all
+        from lfd_torch.experiments.runner import RESULTS
+
+        path = out / RESULTS
+        if not path.exists() or not path.read_text().strip():
+            print(f"error: no records in {path}: run the sweep first", file=sys.stderr)
+            return 2
+        write_all(path, out)
+        n_records = sum(1 for line in path.open() if line.strip())
+        print(f"report of {n_records} records in {path}")
+        return 0
     start = time.perf_counter()
     try:
         store = run_sweep(

@@ -9,6 +9,7 @@ already there (and drops a unit whose records a kill cut short).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -43,10 +44,18 @@ class Unit:
         return (self.figure, self.garnet, self.dataset)
 
 
+# the order figures run in: cheapest first (measured per unit on 2 cores: 7 and 9 about 4-5 s,
+# 8 and 10 about 6-8 s, 6 (d=3) about 30 s), so an interrupted long sweep holds whole figures
+RUN_ORDER = (7, 9, 8, 10, 6)
+
+
 def units_of(sweep: Sweep) -> list[Unit]:
+    """Every unit of ``sweep`` in run order: figure by figure (:data:`RUN_ORDER`), then Garnet
+    by Garnet, so the units done at any time cover whole figures and whole Garnets."""
+    figures = sorted(sweep.figures, key=lambda f: (RUN_ORDER + (f,)).index(f))
     return [
         Unit(f, p, q)
-        for f in sweep.figures
+        for f in figures
         for p in range(sweep.n_garnets)
         for q in range(sweep.n_datasets)
     ]
@@ -83,6 +92,7 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
             garnet.mdp, uniform, n_trajectories=sweep.l_ne, horizon=sweep.h_ne, rng=rng
         )
         problem = garnet_problem(garnet, d_e, d_ne, sweep.gamma)
+        fitted: dict[str, Any] = {}  # step-1 learners run on this data set, by config
         for name in sweep.algorithms:
             overrides = algorithm_overrides(name, fig)
             boosted = overrides.get("score") == "boosted"
@@ -100,7 +110,14 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
                 solver_iterations=sweep.solver_iterations,
                 **overrides,
             )
-            _, m = fit_problem(cfg, problem, evaluator=evaluator)
+            # a learner that builds on another's fit takes the run of the same fit on the same
+            # data: CSI the RCAL run (SPEC section 8: "CSI reuses that score function"), linear
+            # RCAL the Classif run it starts from. Same learner, settings, seed and data: the
+            # same fit; the seconds count it
+            step1 = fitted.get(_builds_on(cfg) or "")
+            result, m = fit_problem(cfg, problem, evaluator=evaluator, step1=step1)
+            seconds = m["seconds"] + (step1.metrics["seconds"] if step1 is not None else 0.0)
+            fitted[_fit_key(cfg)] = result
             records.append(
                 {
                     "figure": unit.figure,
@@ -113,12 +130,30 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
                     "T": m["T"],
                     "T_policy": m.get("T_policy"),
                     "T_mixture": m.get("T_mixture"),
-                    "seconds": m["seconds"],
+                    "seconds": seconds,
                     "seed": seed,
                     "config_hash": config_hash,
                 }
             )
     return records
+
+
+def _fit_key(cfg: Any, algo: str | None = None) -> str:
+    """Everything a learner's fit depends on besides the data (the ``csi_*`` fields concern
+    CSI's step 2 only and are left out); ``algo`` replaces ``cfg.algo``."""
+    fields = {k: v for k, v in dataclasses.asdict(cfg).items() if not k.startswith("csi_")}
+    fields["algo"] = algo or cfg.algo
+    return json.dumps(fields, sort_keys=True, default=str)
+
+
+def _builds_on(cfg: Any) -> str | None:
+    """The key of the fit ``cfg``'s learner starts from: CSI's step 1 (``csi_score`` with CSI's
+    settings), linear RCAL's Classif warm start; None for the others."""
+    if cfg.algo == "csi":
+        return _fit_key(cfg, cfg.csi_score)
+    if cfg.algo == "rcal" and cfg.score != "boosted":
+        return _fit_key(cfg, "classif")
+    return None
 
 
 class SweepMismatch(Exception):
