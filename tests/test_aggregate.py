@@ -306,3 +306,15 @@ def test_claims_never_crash_on_partial_data(tmp_path: Path) -> None:
         claims = A.check_claims(subset)
         assert len(claims) == 5 and all(c["verdict"] for c in claims)
         A.write_claims_md(claims, tmp_path / "claims.md")
+
+
+def test_coverage_counts_what_each_figure_rests_on(tmp_path: Path) -> None:
+    # fig 7: Garnet 0 with 3 data sets, Garnet 1 with 1, two algorithms; fig 8: one run
+    records = grid("MMP", [[0.1, 0.2, 0.3], [0.5]]) + grid("Tree", [[0.4], [0.6]])
+    records += [record("MMP", 5, 0, 0, 0.2, figure=8, setting=2)]
+    rows = A.summarize(records)
+    assert A.coverage(rows) == {7: (2, 3, 6), 8: (1, 1, 1)}
+    text = A.write_claims_md(A.check_claims(rows), tmp_path / "c.md", A.coverage(rows))
+    assert "fig 7: 2 Garnets x 3 data sets (6 runs); fig 8: 1 Garnets x 1 data sets (1 runs)" in (
+        text.read_text()
+    )

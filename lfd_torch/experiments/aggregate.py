@@ -269,7 +269,22 @@ def _figure_title(rows: Sequence[dict[str, Any]], figure: int) -> str:
     d = next((r["d"] for r in rows if r.get("d") is not None), None)
     setting = spec.setting if setting is None and spec else setting
     d = spec.d if d is None and spec else d
-    return f"Fig. {figure} (setting {setting}, d={d})"
+    n_p = max((int(r.get("n_garnets") or 0) for r in rows), default=0)
+    n_q = max((int(r.get("n_datasets") or 0) for r in rows), default=0)
+    size = f", {n_p} Garnets x {n_q} data sets" if n_p else ""
+    return f"Fig. {figure} (setting {setting}, d={d}{size})"
+
+
+def coverage(rows: Sequence[dict[str, Any]]) -> dict[int, tuple[int, int, int]]:
+    """Per figure of the summary: (Garnets, data sets per Garnet, learner runs), the most
+    of any (algorithm, H_E) row (a partial sweep has fewer Garnets than its preset)."""
+    out: dict[int, tuple[int, int, int]] = {}
+    for r in rows:
+        f = int(r["figure"])
+        p, q, n = (int(r.get(k) or 0) for k in ("n_garnets", "n_datasets", "n_runs"))
+        old = out.get(f, (0, 0, 0))
+        out[f] = (max(old[0], p), max(old[1], q), old[2] + n)
+    return dict(sorted(out.items()))
 
 
 def plot_figure(rows: Sequence[dict[str, Any]], figure: int, path: PathLike) -> Path:
@@ -731,9 +746,13 @@ def _cell(text: str) -> str:
     return text.replace("|", "\\|").replace("\n", " ")
 
 
-def write_claims_md(claims: Sequence[dict[str, Any]], path: PathLike) -> Path:
+def write_claims_md(
+    claims: Sequence[dict[str, Any]],
+    path: PathLike,
+    covered: dict[int, tuple[int, int, int]] | None = None,
+) -> Path:
     """``claims`` as a markdown table (claim | numbers | verdict) then one table of parts,
-    written atomically."""
+    written atomically; ``covered`` (from :func:`coverage`) adds what each figure rests on."""
     lines = [
         "# The paper's claims (SPEC section 8) against these results",
         "",
@@ -741,6 +760,18 @@ def write_claims_md(claims: Sequence[dict[str, Any]], path: PathLike) -> Path:
         "records, with the rules and thresholds in its docstring; never edit them by hand "
         "(rerun `write_all`).",
         "",
+    ]
+    if covered:
+        lines.append(
+            "Records: "
+            + "; ".join(
+                f"fig {f}: {p} Garnets x {q} data sets ({n} runs)"
+                for f, (p, q, n) in covered.items()
+            )
+            + "."
+        )
+        lines.append("")
+    lines += [
         "| claim | numbers | verdict |",
         "| --- | --- | --- |",
     ]
@@ -770,7 +801,7 @@ def write_all(records_path: PathLike, out_dir: PathLike, *, seed: int = 0) -> di
     paths = {"summary": write_summary_csv(rows, out / "summary.csv")}
     for f in sorted({r["figure"] for r in rows if r.get("mean_T") is not None}):
         paths[f"fig{f}"] = plot_figure(rows, f, out / f"fig{f}.png")
-    paths["claims"] = write_claims_md(check_claims(rows), out / "claims.md")
+    paths["claims"] = write_claims_md(check_claims(rows), out / "claims.md", coverage(rows))
     from lfd_torch.experiments.tensorboard import write_tensorboard
 
     paths["tensorboard"] = write_tensorboard(rows, out / "tensorboard")
