@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import torch
 from torch import Tensor
@@ -144,10 +145,6 @@ class SampleSystem:
         self.gram_blocks = torch.stack(
             [self.psi_s[idx].T @ self.psi_s[idx] for idx in self.by_action]
         )  # [A, k, k]
-        gram = torch.zeros(k, n_a, k, n_a, dtype=torch.float64, device=dev)
-        for a in range(n_a):
-            gram[:, a, :, a] = self.gram_blocks[a]
-        self.gram = gram.reshape(k * n_a, k * n_a)[self.active][:, self.active]
         n_u = len(uniq)
         self.aggregated = n_a * n_u < len(states)
         h = torch.zeros(n_a * n_u, k, dtype=torch.float64, device=dev)
@@ -157,7 +154,29 @@ class SampleSystem:
         # index of restricted feature (j, a) in the full basis
         full = self.cols.unsqueeze(-1) * n_a + torch.arange(n_a, device=dev)
         self.full_index = full.flatten()[self.active]
-        self.eye = torch.eye(len(self.active), dtype=torch.float64, device=dev)
+        self.n_samples = len(states)
+
+    @cached_property
+    def gram(self) -> Tensor:
+        """``F^T F`` on the active features (the direct route only: built on first use)."""
+        k, n_a = self.k, self.n_a
+        gram = torch.zeros(k, n_a, k, n_a, dtype=torch.float64, device=self.h.device)
+        for a in range(n_a):
+            gram[:, a, :, a] = self.gram_blocks[a]
+        return gram.reshape(k * n_a, k * n_a)[self.active][:, self.active]
+
+    @cached_property
+    def eye(self) -> Tensor:
+        return torch.eye(len(self.active), dtype=torch.float64, device=self.h.device)
+
+    def check(self, data: Transitions) -> SampleSystem:
+        """``self`` if it was built on ``data`` (same number of transitions), else an error."""
+        if self.n_samples != len(data):
+            raise ValueError(
+                f"this SampleSystem was built on {self.n_samples} transitions, the data has "
+                f"{len(data)}: build it with SampleSystem.of(data, phi)"
+            )
+        return self
 
     @classmethod
     def of(cls, data: Transitions, phi: StateActionFeatures) -> SampleSystem:
@@ -273,10 +292,13 @@ def lstd_mu(
     last transition of each trajectory, which has none, is dropped. Off-policy: ``policy(states)
     -> [N, A]`` probabilities give ``phi(s', pi) = sum_a' pi(a'|s') phi(s', a')`` on every
     transition; ``policy`` must be a function of the state alone (it is evaluated once per
-    distinct next state). ``system`` reuses a :class:`SampleSystem` built on ``data``.
+    distinct next state). ``system`` reuses a :class:`SampleSystem` built on ``data``
+    (off-policy only: the on-policy system is built on the pairs of consecutive steps).
     """
+    if ridge <= 0:
+        raise ValueError(f"LSTD-mu needs ridge > 0, got {ridge}")
     if policy is not None:
-        system = SampleSystem.of(data, phi) if system is None else system
+        system = SampleSystem.of(data, phi) if system is None else system.check(data)
         probs = policy(system.next_states_unique).to(torch.float64)  # [U, A]
         y = xi(data.states, data.actions).to(torch.float64)
         if system.low_rank:
@@ -453,7 +475,9 @@ def lspi(
         raise ValueError("LSPI needs transitions (D_R is empty)")
     from lfd_torch.setpolicy import greedy_policy
 
-    system = SampleSystem.of(data, phi) if system is None else system
+    if ridge <= 0:
+        raise ValueError(f"LSPI needs ridge > 0 (SPEC: 1e-3 to 0.1), got {ridge}")
+    system = SampleSystem.of(data, phi) if system is None else system.check(data)
     psi_u = system.psi_u  # [U, k] on the restricted columns: Q(u, .) = psi(u)^T W
     n_a = phi.n_actions
     w = torch.zeros(phi.dim, dtype=torch.float64, device=psi_u.device)

@@ -20,6 +20,7 @@ __all__ = [
     "ObservationFeatures",
     "StateActionFeatures",
     "checkerboard_centres",
+    "state_index",
 ]
 
 
@@ -59,6 +60,17 @@ class TabularFeatures(StateFeatures):
         if states.dtype.is_floating_point:
             raise TypeError("TabularFeatures takes integer state indices, got floating states")
         return nn.functional.one_hot(states.long(), self.n_states).to(self._anchor)
+
+
+def state_index(states: Tensor, n_states: int) -> Tensor:
+    """``states`` as indices into an ``[n_states, ...]`` table, refusing what torch would wrap
+    (negative indices) or fail on with a less clear message (indices past the end)."""
+    idx = states.long()
+    if idx.numel() and (int(idx.min()) < 0 or int(idx.max()) >= n_states):
+        raise IndexError(
+            f"state indices must lie in [0, {n_states}), got {int(idx.min())}..{int(idx.max())}"
+        )
+    return idx
 
 
 def checkerboard_centres(coords: np.ndarray | Tensor) -> Tensor:
@@ -112,7 +124,7 @@ class RBFFeatures(StateFeatures):
 
     def forward(self, states: Tensor) -> Tensor:
         if not states.dtype.is_floating_point and self._table is not None:
-            return self._table[states]
+            return self._table[state_index(states, self.n_states)]
         x = states.to(self.coords) if states.dtype.is_floating_point else self.coords[states]
         if x.shape[-1] != self.coords.shape[-1]:
             raise ValueError(
@@ -178,7 +190,7 @@ class StateActionFeatures(nn.Module):
         tabular psi, one-hot rows: a row lookup)."""
         w = weight.reshape(self.psi.dim, self.n_actions, *weight.shape[1:])
         if isinstance(self.psi, TabularFeatures) and not states.dtype.is_floating_point:
-            return w[states.long()]
+            return w[state_index(states, self.psi.n_states)]
         f = self.psi(states).to(weight.dtype)
         return torch.einsum("nk,ka...->na...", f, w)
 

@@ -542,9 +542,10 @@ def policy_iteration(
 ) -> Solution:
     """Howard's policy iteration, batched: exact evaluation, greedy improvement.
 
-    ``init`` (actions ``[*batch, S]``, default all 0) is the first policy: the result does not
-    depend on it (Q* is unique), only the number of iterations does, so a caller solving a
-    sequence of close rewards passes the previous solution's ``policy.argmax(-1)``.
+    ``init`` (actions ``[*batch, S]``, default all 0) is the first policy: Q* is unique, so the
+    result depends on it only through the evaluation's rounding (about ``tol``; the greedy sets,
+    which use the SPEC tolerance, agree) and the number of iterations does, so a caller solving
+    a sequence of close rewards passes the previous solution's ``policy.argmax(-1)``.
 
     An action is switched only when it beats the current one by more than the SPEC greedy
     tolerance, so floating-point ties cannot make it cycle. While the policy still changes, the
@@ -562,7 +563,9 @@ def policy_iteration(
     else:
         act = init.to(device=r.device, dtype=torch.int64).expand(batch + (s,)).clone()
         if bool(((act < 0) | (act >= a)).any()):
-            raise ValueError(f"init must hold actions in [0, {a}), got {init.min()}..{init.max()}")
+            raise ValueError(
+                f"init must hold actions in [0, {a}), got {int(act.min())}..{int(act.max())}"
+            )
     v: Tensor | None = None
     eval_tol = max(tol, loose_tol)
     for it in range(1, max_iter + 1):

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from lfd_torch.features import StateFeatures, TabularFeatures
+from lfd_torch.features import StateFeatures, TabularFeatures, state_index
 from lfd_torch.setpolicy import greedy_policy
 
 __all__ = ["ScoreFunction", "LinearScore", "MLPScore", "BoostedScore", "greedy_policy_of_score"]
@@ -55,7 +55,7 @@ class LinearScore(ScoreFunction):
     def forward(self, states: Tensor) -> Tensor:
         if isinstance(self.features, TabularFeatures) and not states.dtype.is_floating_point:
             # one-hot(s) @ theta is row s of theta: an index, not an [N, S] product
-            return self.theta[states.long()]
+            return self.theta[state_index(states, self.features.n_states)]
         psi = self.features(states)
         return psi.to(self.theta.dtype) @ self.theta
 

@@ -153,6 +153,7 @@ def test_lspi_equals_the_plain_lstdq_iteration(garnet, basis: str, route: str, m
     d = d + sample_mdp(garnet.mdp, uniform_policy(100, 5), n_trajectories=200, horizon=5, rng=1)
     psi = TabularFeatures(100) if basis == "tabular" else RBFFeatures(garnet.coords)
     phi, r = StateActionFeatures(psi, 5), garnet.mdp.reward[d.states, d.actions]
+    assert SampleSystem.of(d, phi).low_rank == (route == "woodbury")
     # iterate k of lspi must be one plain LSTDQ step from the greedy policy of iterate k - 1
     # (compared step by step, so a rounding-level tie in a greedy set cannot compound)
     prev = LSPIResult(torch.zeros(phi.dim, dtype=torch.float64), phi, 0, False)
@@ -209,3 +210,67 @@ def test_sample_system_solves_the_dense_lstd_system(garnet, basis: str, n_ne: in
             assert system.low_rank
             low = system.solve_low_rank(probs, y, 0.9, 0.1)
             torch.testing.assert_close(low, dense, rtol=1e-9, atol=1e-11)
+
+
+def _dense_lstd(phi, s, a, s2, probs_n, y, gamma=0.9, ridge=0.1):
+    f = phi(s, a).to(torch.float64)
+    g = phi.expected(s2, probs_n).to(torch.float64)
+    eye = torch.eye(phi.dim, dtype=torch.float64)
+    return torch.linalg.solve(f.T @ (f - gamma * g) + ridge * eye, f.T @ y)
+
+
+@pytest.mark.parametrize("case", ["untaken-action", "observations", "rbf-indices"])
+def test_sample_system_edge_cases_solve_the_dense_system(case: str) -> None:
+    """An action no sample takes (an empty block), float observation states (distinct rows by
+    torch.unique(dim=0)) and RBF features of indices: every route solves the dense system."""
+    from lfd_torch.batch_rl import SampleSystem
+    from lfd_torch.features import ObservationFeatures, RBFFeatures
+
+    gen = torch.Generator().manual_seed(0)
+    n_a = 4
+    if case == "untaken-action":
+        phi = StateActionFeatures(TabularFeatures(12), n_a)
+        s, a = torch.randint(0, 6, (40,), generator=gen), torch.randint(0, 3, (40,), generator=gen)
+        s2 = torch.randint(0, 12, (40,), generator=gen)
+    elif case == "observations":
+        phi = StateActionFeatures(ObservationFeatures(3), n_a)
+        obs = torch.randn(5, 3, dtype=torch.float64, generator=gen)
+        s = obs[torch.randint(0, 5, (60,), generator=gen)]
+        s2 = obs[torch.randint(0, 5, (60,), generator=gen)]
+        a = torch.randint(0, n_a, (60,), generator=gen)
+    else:
+        coords = np.stack(np.unravel_index(np.arange(16), (4, 4)), -1)
+        phi = StateActionFeatures(RBFFeatures(coords), n_a)
+        s, s2 = (
+            torch.randint(0, 16, (30,), generator=gen),
+            torch.randint(0, 16, (30,), generator=gen),
+        )
+        a = torch.randint(0, 2, (30,), generator=gen)
+
+    def pi(x: torch.Tensor) -> torch.Tensor:  # a policy that is a function of the state
+        key = x.sum(-1, keepdim=True) if x.dtype.is_floating_point else x.unsqueeze(-1).double()
+        return torch.softmax(torch.sin(key * torch.arange(1, n_a + 1)), -1)
+
+    system = SampleSystem(phi, s, a, s2)
+    y = torch.randn(len(s), 2, dtype=torch.float64, generator=gen)
+    want = _dense_lstd(phi, s, a, s2, pi(s2), y)
+    u = system.next_states_unique
+    torch.testing.assert_close(system.solve(pi(u), system.ft(y), 0.9, 0.1), want)
+    torch.testing.assert_close(system.solve_low_rank(pi(u), y, 0.9, 0.1), want)
+    torch.testing.assert_close(system.solve(pi(s2), system.ft(y), 0.9, 0.1, per_sample=True), want)
+
+
+def test_lstd_refuses_a_zero_ridge_and_a_system_of_other_data(garnet) -> None:
+    from lfd_torch.batch_rl import SampleSystem, lspi
+    from lfd_torch.data import uniform_policy
+
+    d = sample_mdp(garnet.mdp, uniform_policy(100, 5), n_trajectories=20, horizon=5, rng=0)
+    phi = StateActionFeatures(TabularFeatures(100), 5)
+    r = torch.ones(len(d), dtype=torch.float64)
+    with pytest.raises(ValueError, match="ridge > 0"):
+        lspi(d, phi, r, 0.9, ridge=0.0)
+    with pytest.raises(ValueError, match="ridge > 0"):
+        lstd_mu(d, phi, _state_xi(phi.psi), 0.9, ridge=0.0)
+    other = SampleSystem.of(d + d, phi)
+    with pytest.raises(ValueError, match="built on 200 transitions"):
+        lspi(d, phi, r, 0.9, system=other)

@@ -79,3 +79,21 @@ def test_state_action_kronecker_layout() -> None:
     every = phi(torch.tensor([0, 1]))
     assert every.shape == (2, 3, 6)
     torch.testing.assert_close(every[1, 2], phi(torch.tensor([1]), torch.tensor([2]))[0])
+
+
+def test_tabular_lookups_refuse_out_of_range_states() -> None:
+    """Row lookups must not wrap a negative index around (one_hot refused it too)."""
+    from lfd_torch.scores import LinearScore
+
+    psi = TabularFeatures(6)
+    phi = StateActionFeatures(psi, 2)
+    w = torch.zeros(12, dtype=torch.float64)
+    for call in (
+        lambda s: LinearScore(psi, 2)(s),
+        lambda s: phi.contract(s, w),
+        lambda s: RBFFeatures(grid(2, 2))(s),
+    ):
+        with pytest.raises(IndexError, match=r"state indices must lie in \[0, "):
+            call(torch.tensor([0, -1]))
+        with pytest.raises(IndexError, match="state indices"):
+            call(torch.tensor([99]))

@@ -94,6 +94,23 @@ def test_exact_solver_is_solve(rng: np.random.Generator) -> None:
     torch.testing.assert_close(solver.feature_expectations(pi), by_values, atol=1e-10, rtol=0)
 
 
+@pytest.mark.parametrize("d", [2, 3])  # dense evaluation (bitwise) and iterative (to 1e-9)
+def test_exact_solver_warm_starts_give_the_cold_solutions(d: int) -> None:
+    """The solver starts each policy iteration from its last solution; over a sequence of
+    close rewards (as Proj, MWAL, MMP make) every answer is the cold solve's."""
+    g = make_garnet(d, seed=1)
+    xi = TabularFeatures(g.n_states).all_states().unsqueeze(1).expand(-1, g.n_actions, -1)
+    solver = ExactSolver(g.mdp, xi)
+    gen = torch.Generator().manual_seed(0)
+    reward = g.mdp.reward.clone()
+    for _ in range(4):
+        reward = reward + 0.05 * torch.randn(reward.shape, generator=gen, dtype=torch.float64)
+        cold = solve(g.mdp, reward)
+        tol = 0.0 if d == 2 else 1e-9
+        torch.testing.assert_close(solver.q(reward), cold.q, atol=tol, rtol=0)
+        assert torch.equal(solver.solve(reward), greedy_policy(cold.q))
+
+
 def test_exact_solver_takes_a_reward_function() -> None:
     g = make_garnet(2, seed=1)
     xi = TabularFeatures(g.n_states).all_states().unsqueeze(1).expand(-1, g.n_actions, -1)

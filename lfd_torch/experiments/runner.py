@@ -92,7 +92,8 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
             garnet.mdp, uniform, n_trajectories=sweep.l_ne, horizon=sweep.h_ne, rng=rng
         )
         problem = garnet_problem(garnet, d_e, d_ne, sweep.gamma)
-        fitted: dict[str, Any] = {}  # step-1 learners run on this data set, by config
+        # fits run on this data set, by config, with their seconds (reused fits included)
+        fitted: dict[str, tuple[Any, float]] = {}
         for name in sweep.algorithms:
             overrides = algorithm_overrides(name, fig)
             boosted = overrides.get("score") == "boosted"
@@ -114,10 +115,10 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
             # data: CSI the RCAL run (SPEC section 8: "CSI reuses that score function"), linear
             # RCAL the Classif run it starts from. Same learner, settings, seed and data: the
             # same fit; the seconds count it
-            step1 = fitted.get(_builds_on(cfg) or "")
+            step1, step1_seconds = fitted.get(_builds_on(cfg) or "", (None, 0.0))
             result, m = fit_problem(cfg, problem, evaluator=evaluator, step1=step1)
-            seconds = m["seconds"] + (step1.metrics["seconds"] if step1 is not None else 0.0)
-            fitted[_fit_key(cfg)] = result
+            seconds = m["seconds"] + step1_seconds  # a chain of reuses adds up
+            fitted[_fit_key(cfg)] = (result, seconds)
             records.append(
                 {
                     "figure": unit.figure,
