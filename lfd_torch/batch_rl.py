@@ -22,7 +22,7 @@ from torch import Tensor
 
 from lfd_torch.data import Transitions
 from lfd_torch.features import StateActionFeatures
-from lfd_torch.mdp import TabularMDP
+from lfd_torch.mdp import TabularMDP, resolve_method
 
 nn_one_hot = torch.nn.functional.one_hot
 
@@ -376,6 +376,31 @@ def exact_feature_values(
     return v
 
 
+def _adjoint_occupancy(mdp: TabularMDP, pi: Tensor, tol: float = 1e-13) -> Tensor:
+    """``y = (I - gamma P_pi)^{-T} rho`` (rho uniform): the discounted state occupancy, ``[S]``.
+
+    The fixed point ``y <- rho + gamma P_pi^T y`` contracts by gamma in the L1 norm (``P_pi``
+    is stochastic, y >= 0); it stops when the a-posteriori bound ``gamma / (1 - gamma)`` times
+    the step is below ``tol`` times ``||y||_1 = 1 / (1 - gamma)``.
+    """
+    from lfd_torch.mdp import _policy_table
+
+    s, g = mdp.n_states, float(mdp.gamma)
+    index, weight = _policy_table(mdp, pi)  # P_pi as [S, K] successors and weights
+    flat_index = index.reshape(-1)
+    rho = torch.full((s,), 1.0 / s, dtype=torch.float64, device=weight.device)
+    y = rho.clone()
+    bound = tol * (1 - g) / max(g, 1e-300) / (1 - g)
+    for _ in range(100_000):
+        pushed = torch.zeros_like(y).index_add_(0, flat_index, (weight * y[:, None]).reshape(-1))
+        y_new = rho + g * pushed
+        step = float((y_new - y).abs().sum())
+        y = y_new
+        if step <= bound:
+            return y
+    raise RuntimeError("the adjoint fixed point did not converge (is gamma < 1?)")
+
+
 def exact_mean_feature_values(
     mdp: TabularMDP, policy: Tensor, xi_table: Tensor, *, dense: Tensor | None = None
 ) -> Tensor:
@@ -388,9 +413,14 @@ def exact_mean_feature_values(
     if mdp.batch_shape:
         raise ValueError("exact feature expectations take one MDP; loop over the batch")
     s = mdp.n_states
+    pi = policy.to(torch.float64)
+    if resolve_method(mdp) == "richardson":
+        # above 256 states with gamma <= 0.95 (policy_evaluation's rule): the fixed point
+        # y <- rho + gamma P_pi^T y over the sparse successor table, a scatter per sweep
+        xi_pi = torch.einsum("sa,sak->sk", pi, xi_table.to(torch.float64))
+        return _adjoint_occupancy(mdp, pi) @ xi_pi
     if s > 4096:
         return exact_feature_values(mdp, policy, xi_table, dense=dense).mean(0)
-    pi = policy.to(torch.float64)
     xi_pi = torch.einsum("sa,sak->sk", pi, xi_table.to(torch.float64))  # [S, k]
     p = mdp.dense_transitions() if dense is None else dense
     p_pi = torch.einsum("sa,sat->st", pi, p)

@@ -274,3 +274,19 @@ def test_lstd_refuses_a_zero_ridge_and_a_system_of_other_data(garnet) -> None:
     other = SampleSystem.of(d + d, phi)
     with pytest.raises(ValueError, match="built on 200 transitions"):
         lspi(d, phi, r, 0.9, system=other)
+
+
+def test_mean_feature_values_above_256_states_use_the_adjoint_fixed_point() -> None:
+    """d=3 (1,000 states, gamma 0.9): the sparse adjoint iteration gives the mean of the
+    dense per-feature values (k = 1,000 right-hand sides) to 1e-11."""
+    from lfd_torch.batch_rl import exact_feature_values, exact_mean_feature_values
+    from lfd_torch.mdp import resolve_method
+
+    g = make_garnet(3, seed=2)
+    assert resolve_method(g.mdp) == "richardson"
+    xi = TabularFeatures(g.n_states).all_states().unsqueeze(1).expand(-1, g.n_actions, -1)
+    for pi in (g.expert_policy.to(torch.float64), torch.full((1000, 5), 0.2, dtype=torch.float64)):
+        want = exact_feature_values(g.mdp, pi, xi).mean(0)
+        torch.testing.assert_close(
+            exact_mean_feature_values(g.mdp, pi, xi), want, rtol=0, atol=1e-11
+        )
