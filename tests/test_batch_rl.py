@@ -26,27 +26,19 @@ def _state_xi(psi: TabularFeatures):
 def test_exact_feature_expectations_are_q_functions_of_each_feature(
     rng: np.random.Generator,
 ) -> None:
-    # mu^pi[..., j] is Q^pi of the reward xi[..., j]: check against q_pi, feature by feature.
-    mdp = random_mdp(rng, 15, 3, 2)
-    pi = torch.as_tensor(rng.dirichlet(np.ones(3), size=15))
-    xi = torch.as_tensor(rng.normal(size=(15, 3, 4)))
-    mu = exact_feature_expectations(mdp, pi, xi)
-    for j in range(4):
-        torch.testing.assert_close(mu[..., j], q_pi(mdp, pi, xi[..., j]), rtol=0, atol=1e-10)
-
-
-def test_mean_feature_values_by_the_adjoint_equal_the_mean_of_q_pi(
-    rng: np.random.Generator,
-) -> None:
-    # mu^pi(rho) = mean_s sum_a pi(a|s) Q^pi_{xi_j}(s, a), feature by feature (rho uniform)
+    # mu^pi[..., j] is Q^pi of the reward xi[..., j]: check against q_pi, feature by feature;
+    # and mu^pi(rho) (the adjoint route) is mean_s sum_a pi(a|s) Q^pi_{xi_j}(s, a)
     from lfd_torch.batch_rl import exact_mean_feature_values
 
     mdp = random_mdp(rng, 15, 3, 2)
     pi = torch.as_tensor(rng.dirichlet(np.ones(3), size=15))
     xi = torch.as_tensor(rng.normal(size=(15, 3, 4)))
-    got = exact_mean_feature_values(mdp, pi, xi)
-    want = torch.stack([(pi * q_pi(mdp, pi, xi[..., j])).sum(-1).mean() for j in range(4)])
-    torch.testing.assert_close(got, want, rtol=0, atol=1e-10)
+    mu = exact_feature_expectations(mdp, pi, xi)
+    q = [q_pi(mdp, pi, xi[..., j]) for j in range(4)]
+    for j in range(4):
+        torch.testing.assert_close(mu[..., j], q[j], rtol=0, atol=1e-10)
+    want = torch.stack([(pi * q[j]).sum(-1).mean() for j in range(4)])
+    torch.testing.assert_close(exact_mean_feature_values(mdp, pi, xi), want, rtol=0, atol=1e-10)
 
 
 def test_lstd_mu_converges_to_the_exact_expert_feature_expectations(garnet) -> None:
