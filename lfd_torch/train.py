@@ -57,6 +57,9 @@ class TrainConfig:
 
     algo: str = _f("rcal", "learner", choices=ALGOS)
     env: str = _f(GARNET_ENV, "Gymnasium env id (another id needs --demos)")
+    env_kwargs: str = _f(
+        "", "JSON keyword arguments of gym.make for --env, e.g. '{\"is_slippery\": false}'"
+    )
     n_dims: int = _f(2, "Garnet grid dimension d (N_S = 10^d)")
     garnet_seed: int = _f(0, "seed naming the Garnet MDP")
     gamma: float = _f(0.9, "discount (SPEC decision: 0.9)")
@@ -210,7 +213,13 @@ def _env_problem(cfg: TrainConfig) -> Problem:
     if cfg.demos is None:
         raise UsageError(f"--env {cfg.env} needs --demos FILE.npz (expert Transitions)")
     try:
-        env = gym.make(cfg.env)
+        kwargs = json.loads(cfg.env_kwargs) if cfg.env_kwargs.strip() else {}
+    except json.JSONDecodeError as err:
+        raise UsageError(f"--env-kwargs {cfg.env_kwargs!r} is not JSON ({err})") from err
+    if not isinstance(kwargs, dict):
+        raise UsageError(f"--env-kwargs must be a JSON object, got {cfg.env_kwargs!r}")
+    try:
+        env = gym.make(cfg.env, **kwargs)
     except Exception as err:  # gymnasium raises several types for unknown or broken ids
         raise UsageError(f"--env {cfg.env}: cannot make it ({err})") from err
     if not isinstance(env.action_space, gym.spaces.Discrete):
@@ -479,7 +488,8 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
 
 
 def summary_line(cfg: TrainConfig, metrics: dict[str, Any]) -> str:
-    parts = [f"{cfg.algo} on {cfg.env} (d={cfg.n_dims}, seed={cfg.seed})"]
+    where = f"d={cfg.n_dims}, seed={cfg.seed}" if cfg.env == GARNET_ENV else f"seed={cfg.seed}"
+    parts = [f"{cfg.algo} on {cfg.env} ({where})"]
     if "T" in metrics:
         parts.append(f"T={metrics['T']:.4f}")
     if "return_mean" in metrics:

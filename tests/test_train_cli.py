@@ -114,15 +114,18 @@ def test_own_demonstrations_on_an_env_without_a_model(
     import gymnasium as gym
 
     env = gym.make("FrozenLake-v1", is_slippery=False)
-    # a demonstrator that goes right then down: reaches the goal of the 4x4 map often enough
+    # the README's demonstrator: the shortest path to the goal of the 4x4 map
+    path = {0: 1, 4: 1, 8: 2, 9: 2, 10: 1, 14: 2}  # down, down, right, right, down, right
     demos = sample_env(
-        env, lambda obs, rng: int(rng.integers(1, 3)), n_trajectories=5, horizon=20, rng=0
+        env, lambda obs, rng: path.get(int(obs), 2), n_trajectories=5, horizon=20, rng=0
     )
     demos.save(tmp_path / "fl.npz")
     rc, out, err = _run(
         [
             "--env",
             "FrozenLake-v1",
+            "--env-kwargs",
+            '{"is_slippery": false}',
             "--demos",
             str(tmp_path / "fl.npz"),
             "--algo",
@@ -138,7 +141,13 @@ def test_own_demonstrations_on_an_env_without_a_model(
     assert rc == 0, err
     metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
     assert "return_mean" in metrics and "T" not in metrics
-    assert "return=" in out
+    assert metrics["return_mean"] == 1.0  # the imitated path reaches the goal every time
+    assert "return=" in out and "(d=" not in out  # no Garnet size for another env
+    rc, _, err = _run(
+        ["--env", "FrozenLake-v1", "--env-kwargs", "[1]", "--demos", str(tmp_path / "fl.npz")],
+        capsys,
+    )
+    assert rc == 2 and "--env-kwargs must be a JSON object" in err
 
 
 def _object_npz(path: Path) -> None:
