@@ -322,9 +322,16 @@ def _chain_matvec(index: Tensor, weight: Tensor) -> Callable[[Tensor], Tensor]:
     n = index.shape[0]
     flat = index.reshape(n, -1)
 
+    if index.numel() <= _SMALL_CHAIN:
+        # one small chain (an unbatched d=3 Garnet): a product and a sum over K cost a third
+        # less than einsum; on a batch einsum's reduction is several times faster (measured)
+        def matvec(v: Tensor) -> Tensor:
+            return (v.gather(1, flat).reshape(index.shape) * weight).sum(-1)
+
+        return matvec
+
     def matvec(v: Tensor) -> Tensor:
-        # a product and a sum over K: a third cheaper than einsum at these sizes
-        return (v.gather(1, flat).reshape(index.shape) * weight).sum(-1)
+        return torch.einsum("nsk,nsk->ns", v.gather(1, flat).reshape(index.shape), weight)
 
     return matvec
 
@@ -399,6 +406,7 @@ def _gmres(
 
 
 _CHECK_EVERY = 4  # Richardson sweeps between two tests of its stopping bound
+_SMALL_CHAIN = 10_000  # successor entries up to which the chain matvec skips einsum
 
 
 def resolve_method(mdp: TabularMDP, method: EvalMethod = "auto") -> EvalMethod:
