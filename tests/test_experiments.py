@@ -217,3 +217,42 @@ def test_a_learner_reusing_a_fit_of_its_unit_equals_one_fitting_its_own(
         assert second["seconds"] > first["seconds"]
         if user == "CSI" and figure == 7:  # Theorem 2: J*'s optimal policy is RCAL's own
             assert second["T"] == pytest.approx(first["T"], abs=1e-9)
+
+
+def test_a_resumed_sweep_records_its_code_and_warns_when_it_changed(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """sweep.json lists the code versions that wrote the records; resuming with other code
+    is allowed (same arguments) but said on stderr."""
+    from lfd_torch.experiments.runner import ResultStore, code_version
+
+    ResultStore(tmp_path, TINY)
+    meta = json.loads((tmp_path / "sweep.json").read_text())
+    assert meta["commits"] == [code_version()]
+    ResultStore(tmp_path, TINY)
+    assert "warning" not in capsys.readouterr().err
+    meta["commits"] = ["0123456789ab"]
+    (tmp_path / "sweep.json").write_text(json.dumps(meta))
+    ResultStore(tmp_path, TINY)
+    assert "holds records of code 0123456789ab" in capsys.readouterr().err
+    commits = json.loads((tmp_path / "sweep.json").read_text())["commits"]
+    assert commits == ["0123456789ab", code_version()]
+
+
+def test_check_records_script_recomputes_units(tmp_path: Path) -> None:
+    """scripts/check_records.py: a stored unit recomputes to the same records (exit 0); an
+    edited record is caught (exit 1); a unit not run is exit 2."""
+    run_sweep(TINY, tmp_path, workers=1, progress=False)
+    script = [sys.executable, "scripts/check_records.py", str(tmp_path)]
+    root = Path(__file__).resolve().parents[1]
+    ok = subprocess.run([*script, "--unit", "7,1,0"], cwd=root, capture_output=True, text=True)
+    assert ok.returncode == 0 and "the same" in ok.stdout, ok.stderr
+    lines = (tmp_path / "results.jsonl").read_text().splitlines()
+    rows = [json.loads(line) for line in lines]
+    target = next(r for r in rows if (r["garnet"], r["dataset"]) == (1, 0))
+    target["T"] += 1e-9
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    bad = subprocess.run([*script, "--unit", "7,1,0"], cwd=root, capture_output=True, text=True)
+    assert bad.returncode == 1 and "1 differences" in bad.stdout
+    gone = subprocess.run([*script, "--unit", "7,9,0"], cwd=root, capture_output=True, text=True)
+    assert gone.returncode == 2

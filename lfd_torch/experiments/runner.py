@@ -157,6 +157,37 @@ def _builds_on(cfg: Any) -> str | None:
     return None
 
 
+def code_version() -> str:
+    """The git commit of this checkout (``+dirty`` with uncommitted changes to tracked files),
+    or the package version outside a git checkout."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            return f"lfd_torch {version('lfd_torch')}"
+        except PackageNotFoundError:
+            return "unknown"
+    return commit + ("+dirty" if dirty else "")
+
+
 class SweepMismatch(Exception):
     """The output directory holds a different sweep."""
 
@@ -173,6 +204,7 @@ class ResultStore:
         self.out, self.sweep, self.hash = out, sweep, sweep.config_hash()
         out.mkdir(parents=True, exist_ok=True)
         meta = out / SWEEP_FILE
+        old: dict[str, Any] = {}
         if meta.exists():
             old = json.loads(meta.read_text())
             if old.get("hash") != self.hash:
@@ -183,7 +215,23 @@ class ResultStore:
                         "start over"
                     )
                 (out / RESULTS).unlink(missing_ok=True)
-        atomic_write_text(meta, json.dumps({"hash": self.hash, "sweep": sweep.to_json()}, indent=2))
+        # the code that writes records: a resumed sweep whose code changed is warned about
+        # (its arguments are the same, so its hash is; its numbers may not be)
+        commits = list(old.get("commits", [])) if meta.exists() and not force else []
+        here = code_version()
+        if commits and here not in commits:
+            print(
+                f"warning: {out} holds records of code {', '.join(commits)}; this is {here}. "
+                "The new records may differ from the old ones; use another --out or --force "
+                "to keep one code version per sweep",
+                file=sys.stderr,
+            )
+        if here not in commits:
+            commits.append(here)
+        atomic_write_text(
+            meta,
+            json.dumps({"hash": self.hash, "sweep": sweep.to_json(), "commits": commits}, indent=2),
+        )
         self.path = out / RESULTS
         self.per_unit = len(sweep.h_grid) * len(sweep.algorithms)
         self.done = self._recover()

@@ -1,0 +1,74 @@
+"""Recompute sweep units with this checkout's code and compare them with the stored records.
+
+Same seed, same numbers: a unit (figure, Garnet, data set) recomputed from ``OUT/sweep.json``
+must give every field of its records in ``OUT/results.jsonl`` exactly, except ``seconds``. Use it
+on a few units before resuming a long sweep with newer code, or to check someone's results.
+
+    python scripts/check_records.py runs/bridging-paper --unit 7,3,4 --unit 9,0,0
+
+Exit code 0 when every unit matches, 1 when one differs (the differences are printed), 2 when a
+unit is not in the records.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from lfd_torch.experiments.aggregate import load_records
+from lfd_torch.experiments.figures import Sweep
+from lfd_torch.experiments.runner import RESULTS, SWEEP_FILE, Unit, run_unit
+
+
+def _sweep(meta: dict) -> Sweep:
+    raw = dict(meta["sweep"])
+    for name in ("figures", "algorithms", "h_grid"):
+        raw[name] = tuple(raw[name])
+    sweep = Sweep(**raw)
+    if sweep.config_hash() != meta["hash"]:
+        raise SystemExit(
+            f"sweep.json's hash {meta['hash']} is not its sweep's {sweep.config_hash()}"
+        )
+    return sweep
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out", type=Path, help="a sweep's output directory")
+    parser.add_argument(
+        "--unit", action="append", required=True, help="FIGURE,GARNET,DATASET (repeatable)"
+    )
+    args = parser.parse_args()
+    meta = json.loads((args.out / SWEEP_FILE).read_text())
+    sweep = _sweep(meta)
+    stored = load_records(args.out / RESULTS)
+    status = 0
+    for text in args.unit:
+        fig, p, q = (int(x) for x in text.split(","))
+        old = [r for r in stored if (r["figure"], r["garnet"], r["dataset"]) == (fig, p, q)]
+        if not old:
+            print(f"unit {fig},{p},{q}: not in {args.out / RESULTS}", file=sys.stderr)
+            return 2
+        new = run_unit(sweep, Unit(fig, p, q), meta["hash"])
+        by_key = {(r["algo"], r["H_E"]): r for r in new}
+        diffs = []
+        for r in old:
+            mine = by_key.get((r["algo"], r["H_E"]), {})
+            diffs += [
+                f"{r['algo']} H_E={r['H_E']} {k}: stored {r[k]!r}, now {mine.get(k)!r}"
+                for k in r
+                if k != "seconds" and r[k] != mine.get(k)
+            ]
+        if len(new) != len(old):
+            diffs.append(f"{len(old)} stored records, {len(new)} now")
+        print(f"unit {fig},{p},{q}: " + ("the same" if not diffs else f"{len(diffs)} differences"))
+        for line in diffs:
+            print("  " + line)
+        status = status or (1 if diffs else 0)
+    return status
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
