@@ -185,11 +185,8 @@ class SampleSystem:
 
     def ft(self, y: Tensor) -> Tensor:
         """``F^T Y`` on the active features, ``[n_active, *Y.shape[1:]]``."""
-        y = y.to(torch.float64)
-        out = torch.zeros(self.k, self.n_a, *y.shape[1:], dtype=torch.float64, device=y.device)
-        for a, idx in enumerate(self.by_action):
-            out[:, a] = torch.tensordot(self.psi_s[idx], y[idx], dims=([0], [0]))
-        return out.reshape(self.k * self.n_a, *y.shape[1:])[self.active]
+        blocks = self.ft_blocks(y)  # [A, k, ...]; feature (j, a) is row j * A + a
+        return blocks.transpose(0, 1).reshape(self.k * self.n_a, *y.shape[1:])[self.active]
 
     def cross(self, probs: Tensor, *, per_sample: bool = False) -> Tensor:
         """``F^T G_pi`` on the active features: ``probs`` is ``pi(.|u)`` at the distinct next
@@ -390,7 +387,8 @@ def _adjoint_occupancy(mdp: TabularMDP, pi: Tensor, tol: float = 1e-13) -> Tenso
     flat_index = index.reshape(-1)
     rho = torch.full((s,), 1.0 / s, dtype=torch.float64, device=weight.device)
     y = rho.clone()
-    bound = tol * (1 - g) / max(g, 1e-300) / (1 - g)
+    # gamma / (1 - gamma) * step <= tol / (1 - gamma)
+    bound = tol / max(g, 1e-300)
     for _ in range(100_000):
         pushed = torch.zeros_like(y).index_add_(0, flat_index, (weight * y[:, None]).reshape(-1))
         y_new = rho + g * pushed
@@ -413,15 +411,15 @@ def exact_mean_feature_values(
     if mdp.batch_shape:
         raise ValueError("exact feature expectations take one MDP; loop over the batch")
     s = mdp.n_states
+    iterative = resolve_method(mdp) == "richardson"
+    if s > 4096 and not iterative:
+        return exact_feature_values(mdp, policy, xi_table, dense=dense).mean(0)
     pi = policy.to(torch.float64)
-    if resolve_method(mdp) == "richardson":
+    xi_pi = torch.einsum("sa,sak->sk", pi, xi_table.to(torch.float64))  # [S, k]
+    if iterative:
         # above 256 states with gamma <= 0.95 (policy_evaluation's rule): the fixed point
         # y <- rho + gamma P_pi^T y over the sparse successor table, a scatter per sweep
-        xi_pi = torch.einsum("sa,sak->sk", pi, xi_table.to(torch.float64))
         return _adjoint_occupancy(mdp, pi) @ xi_pi
-    if s > 4096:
-        return exact_feature_values(mdp, policy, xi_table, dense=dense).mean(0)
-    xi_pi = torch.einsum("sa,sak->sk", pi, xi_table.to(torch.float64))  # [S, k]
     p = mdp.dense_transitions() if dense is None else dense
     p_pi = torch.einsum("sa,sat->st", pi, p)
     eye = torch.eye(s, dtype=torch.float64, device=p_pi.device)
@@ -519,21 +517,21 @@ def lspi(
         wb = system.woodbury(ridge)
         c = torch.cholesky_solve(system.ft_blocks(rewards.unsqueeze(-1)), wb.chol)[..., 0]
         qc = psi_u @ c.T  # [U, A]: Q of c at the distinct next states
-        for it in range(1, max_iter + 1):
-            probs = greedy_policy(q_u.unsqueeze(0)).squeeze(0)  # [U, A]
+
+        def evaluate(probs: Tensor) -> tuple[Tensor, Tensor]:  # (w, Q at the next states)
             x = torch.linalg.solve(wb.lhs(probs, gamma), (probs * qc).sum(-1))
-            q_u = qc + gamma * torch.einsum("auv,v->ua", wb.z, x)
             w_new = system.to_full(c + gamma * torch.einsum("ajv,v->aj", wb.y, x))
-            done = float((w_new - result.w).norm()) < tol
-            result = LSPIResult(w_new, phi, it, done)
-            if done:
-                break
-        return result
-    b = system.ft(rewards)
+            return w_new, qc + gamma * torch.einsum("auv,v->ua", wb.z, x)
+    else:
+        b = system.ft(rewards)
+
+        def evaluate(probs: Tensor) -> tuple[Tensor, Tensor]:
+            w_new = system.solve(probs, b, gamma, ridge)
+            return w_new, psi_u @ w_new.reshape(phi.psi.dim, n_a)[system.cols]
+
     for it in range(1, max_iter + 1):
         probs = greedy_policy(q_u.unsqueeze(0)).squeeze(0)  # [U, A]
-        w_new = system.solve(probs, b, gamma, ridge)
-        q_u = psi_u @ w_new.reshape(phi.psi.dim, n_a)[system.cols]
+        w_new, q_u = evaluate(probs)
         done = float((w_new - result.w).norm()) < tol
         result = LSPIResult(w_new, phi, it, done)
         if done:

@@ -212,7 +212,7 @@ class ResultStore:
                 (out / RESULTS).unlink(missing_ok=True)
         # the code that writes records: a resumed sweep whose code changed is warned about
         # (its arguments are the same, so its hash is; its numbers may not be)
-        commits = list(old.get("commits", [])) if meta.exists() and not force else []
+        commits = [] if force else list(old.get("commits", []))
         here = code_version()
         if commits and here not in commits:
             print(
