@@ -48,6 +48,11 @@ class RunLogger:
         self._writer: Any = None
 
     @property
+    def enabled(self) -> bool:
+        """Whether anything is written: work done only to be logged can be skipped when not."""
+        return self.logdir is not None
+
+    @property
     def writer(self) -> Any:
         if self._writer is None and self.logdir is not None:
             from torch.utils.tensorboard import SummaryWriter

@@ -128,6 +128,31 @@ def test_best_iterate_is_kept_and_patience_stops_early() -> None:
     assert final <= min(h["loss/margin"] for h in result.history) + 1e-12
 
 
+def test_mid_training_scores_are_computed_only_when_logged(tmp_path) -> None:
+    """``evaluate`` runs every ``eval_every`` steps for TensorBoard only; without a log the
+    trainer skips those calls (the sweep's case) and the result does not change."""
+    from lfd_torch.logging import RunLogger
+
+    batch, mdp, _ = small_problem()
+    calls: dict[str, int] = {}
+    results = {}
+    for name, logger in (("off", RunLogger(None)), ("on", RunLogger(tmp_path))):
+        calls[name] = 0
+
+        def evaluate(policy: Tensor, name: str = name) -> dict[str, float]:
+            calls[name] += 1
+            return {"T": float(normalized_error(mdp, policy))}
+
+        tr = ClassifTrainer(
+            score=LinearScore(TabularFeatures(100), 5), steps=100, eval_every=20, logger=logger
+        )
+        results[name] = tr.fit(batch, mdp=mdp, evaluate=evaluate)
+        logger.close()
+    assert calls == {"off": 1, "on": 1 + 4}  # the final score; with the log also t = 20..80
+    assert torch.equal(results["off"].policy, results["on"].policy)
+    assert results["off"].metrics["T"] == results["on"].metrics["T"]
+
+
 class ExplodingConstraint(RewardConstraint):
     def penalty(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
         return implied_reward(score, batch, mdp).sum() * float("inf")

@@ -125,7 +125,8 @@ class Trainer:
         device: where tensors live; the model, data and MDP are moved there.
         logger: a :class:`~lfd_torch.logging.RunLogger` (TensorBoard) or None.
         progress: tqdm bar; None shows it only on a TTY.
-        eval_every: call the ``evaluate`` callback every this many steps (and at the end).
+        eval_every: call the ``evaluate`` callback every this many steps when the logger
+            writes (the scores are only logged), and at the end in every case.
         log_every: log the losses every this many steps.
     """
 
@@ -313,7 +314,15 @@ class Trainer:
                 history.append(row)
                 self.logger.scalars({k: v for k, v in row.items() if k != "step"}, step_offset + t)
                 bar.set_postfix(loss=f"{value:.4f}")
-            if evaluate is not None and batch.n_states and t % self.eval_every == 0 and t > 0:
+            # mid-training scores only go to TensorBoard: without a log they are not computed
+            # (an evaluation of a d=3 Garnet costs as much as a few dozen steps)
+            if (
+                evaluate is not None
+                and self.logger.enabled
+                and batch.n_states
+                and t % self.eval_every == 0
+                and t > 0
+            ):
                 metrics = evaluate(greedy_policy_of_score(score, batch.n_states))
                 self.logger.scalars({f"eval/{k}": v for k, v in metrics.items()}, step_offset + t)
             if self.patience is not None and since_best >= self.patience:
