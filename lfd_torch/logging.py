@@ -31,6 +31,10 @@ TAGS: dict[str, str] = {
     "eval/T_mixture": (
         "Proj / MWAL: T of the mixture (one iterate drawn per episode with the algorithm's weights)"
     ),
+    "eval/T_solver": (
+        "MMP: T of the greedy policy of its last solve "
+        "(the setting's solver: LSPI without the model)"
+    ),
     "eval/T_mixture_stationary": (
         "Proj / MWAL: T of the state-wise average of the iterates (the policy in `policy.npy`)"
     ),

@@ -16,6 +16,7 @@ from torch import Tensor, nn
 
 from lfd_torch.features import StateFeatures, TabularFeatures, state_index
 from lfd_torch.setpolicy import greedy_policy
+from lfd_torch.trees import TensorTree, tree_state
 
 __all__ = ["ScoreFunction", "LinearScore", "MLPScore", "BoostedScore", "greedy_policy_of_score"]
 
@@ -128,6 +129,11 @@ class BoostedScore(ScoreFunction):
     Trees are scikit-learn regressors fitted by :class:`trainers.rcal.BoostedRCALTrainer`
     (functional subgradient descent); ``n_used`` truncates the ensemble (the best iterate is a
     prefix of it). It has no torch parameters: it is fitted, not optimised by autograd.
+
+    The trees, their steps and ``n_used`` are in the ``state_dict`` as tensors and plain numbers
+    (:mod:`lfd_torch.trees`), so ``torch.load(path, weights_only=True)`` reads a saved one; a
+    ``BoostedScore(features, n_actions)`` that loads it predicts exactly as the fitted one (with
+    the pure-torch :class:`~lfd_torch.trees.TensorTree`; a fitted one keeps scikit-learn's).
     """
 
     def __init__(self, features: StateFeatures, n_actions: int) -> None:
@@ -162,9 +168,53 @@ class BoostedScore(ScoreFunction):
             for tree, step in zip(
                 self.trees[: self.n_used], self.steps[: self.n_used], strict=True
             ):
+                if isinstance(tree, TensorTree):  # restored from a state dict: the same bits
+                    out += step * tree.predict(torch.from_numpy(x))
+                    continue
                 pred = tree.predict(x, check_input=False)  # type: ignore[attr-defined]
                 out += step * torch.as_tensor(pred)
         return out.reshape(n, self.n_actions).to(states.device)
 
     def table(self, n_states: int) -> Tensor:
         return self(torch.arange(n_states))
+
+    def get_extra_state(self) -> dict:
+        """Every tree (also past ``n_used``), its step and ``n_used``: tensors and numbers only."""
+        return {
+            "format": 1,
+            "n_used": int(self.n_used),
+            "steps": torch.tensor(self.steps, dtype=torch.float64),
+            "trees": [tree_state(t) for t in self.trees],
+        }
+
+    def set_extra_state(self, state: dict) -> None:
+        if not isinstance(state, dict) or state.get("format") != 1:
+            raise ValueError("BoostedScore: not a boosted score's state (expected format 1)")
+        missing = [k for k in ("n_used", "steps", "trees") if k not in state]
+        if missing:
+            raise ValueError(f"BoostedScore: the state lacks {', '.join(missing)}")
+        steps, trees, n_used = state["steps"], state["trees"], state["n_used"]
+        if not isinstance(steps, Tensor) or steps.dim() != 1 or steps.dtype != torch.float64:
+            raise ValueError("BoostedScore: steps must be a 1-D float64 tensor")
+        if not isinstance(trees, list) or len(trees) != len(steps):
+            raise ValueError(
+                f"BoostedScore: trees must be a list with one tree a step ({len(steps)} steps)"
+            )
+        if isinstance(n_used, bool) or not isinstance(n_used, int) or not 0 <= n_used <= len(trees):
+            raise ValueError(f"BoostedScore: n_used must be an int in [0, {len(trees)}]")
+        restored = []
+        width = getattr(self.features, "dim", None)
+        for k, tree in enumerate(trees):
+            try:
+                t = TensorTree.from_state(tree)
+            except ValueError as err:
+                raise ValueError(f"BoostedScore: tree {k}: {err}") from None
+            if t.is_classifier:
+                raise ValueError(f"BoostedScore: tree {k} is a classifier, not a regressor")
+            if width is not None and t.n_features != width + self.n_actions:
+                raise ValueError(
+                    f"BoostedScore: tree {k} takes {t.n_features} inputs, the design rows have "
+                    f"{width} + {self.n_actions}"
+                )
+            restored.append(t)
+        self.trees, self.steps, self.n_used = restored, steps.tolist(), n_used

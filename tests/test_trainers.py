@@ -153,6 +153,23 @@ def test_mid_training_scores_are_computed_only_when_logged(tmp_path) -> None:
     assert results["off"].metrics["T"] == results["on"].metrics["T"]
 
 
+def test_best_iterate_snapshot_keeps_a_non_tensor_extra_state() -> None:
+    """A score with parameters and a dict extra state (e.g. fitted trees next to a linear
+    part) trains: the best-iterate snapshot copies the dict instead of calling .detach() on it."""
+
+    class Tagged(LinearScore):
+        def get_extra_state(self) -> dict:
+            return {"format": 1, "trees": [torch.arange(3)]}
+
+        def set_extra_state(self, state: dict) -> None:
+            self.restored = state
+
+    batch, _, _ = small_problem()
+    score = Tagged(TabularFeatures(100), 5)
+    result = ClassifTrainer(score=score, steps=20).fit(batch)
+    assert torch.equal(result.score.restored["trees"][0], torch.arange(3))
+
+
 class ExplodingConstraint(RewardConstraint):
     def penalty(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
         return implied_reward(score, batch, mdp).sum() * float("inf")

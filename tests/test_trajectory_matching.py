@@ -144,7 +144,7 @@ def test_mmp_loss_and_output_policy() -> None:
     assert float(loss[seen, g.expert_actions[seen]].abs().sum()) == 0
     trainer = oracle("mmp", g)
     result = trainer.fit(batch, mdp=g.mdp)
-    assert result.policy_suffix == ""
+    assert result.policy_suffix == "_solver"
     # its policy: the greedy policy of Q* of the returned reward (no loss augmentation)
     torch.testing.assert_close(result.policy, greedy_policy_of_reward(g.mdp, result.reward))
 
@@ -166,7 +166,7 @@ def test_fit_logs_the_gap_and_evaluates_the_output() -> None:
     for name, key in (
         ("proj", "T_mixture_stationary"),
         ("mwal", "T_mixture_stationary"),
-        ("mmp", "T"),
+        ("mmp", "T_solver"),
     ):
         logger = Recorder()
         result = ALGOS[name](features=TabularFeatures(100), logger=logger, n_iterations=4).fit(
@@ -177,6 +177,8 @@ def test_fit_logs_the_gap_and_evaluates_the_output() -> None:
         assert gaps[-1][0] == result.metrics["feature_gap"]
         assert [r["train/feature_gap"] for r in result.history] == [v for v, _ in gaps]
         assert 0 <= result.metrics[key] < 1
+        # the output policy is logged once, under its own name: eval/T is left to the reward
+        assert [tag for tag, _, _ in logger.rows if tag.startswith("eval/")] == [f"eval/{key}"]
         assert result.score is None and result.reward.shape == (100, 5)
 
 

@@ -14,6 +14,7 @@ and :class:`~lfd_torch.data.Transitions`, never a Garnet.
 
 from __future__ import annotations
 
+import copy
 import math
 import sys
 import time
@@ -82,7 +83,8 @@ class FitResult:
     metrics: dict[str, float] = field(default_factory=dict)
     history: list[dict[str, float]] = field(default_factory=list)
     # metrics of ``policy`` are named ``T{policy_suffix}``: "" for IL, "_policy" for the greedy
-    # policy of an IRL score function, "_mixture" for Proj / MWAL mixtures (T is the reward's)
+    # policy of an IRL score function, "_mixture_stationary" for the state-wise average of the
+    # Proj / MWAL iterates, "_solver" for MMP's last solve (for IRL, T is the reward's)
     policy_suffix: str = ""
 
 
@@ -338,9 +340,13 @@ class Trainer:
         score.load_state_dict(best_state)
 
 
-def _snapshot(module: nn.Module) -> dict[str, Tensor]:
-    """A copy of ``module``'s state (the best iterate), cheaper than ``deepcopy``."""
-    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+def _snapshot(module: nn.Module) -> dict[str, Any]:
+    """A copy of ``module``'s state (the best iterate), cheaper than ``deepcopy``; an extra
+    state that is not a tensor (fitted trees) is deep-copied."""
+    return {
+        k: v.detach().clone() if isinstance(v, Tensor) else copy.deepcopy(v)
+        for k, v in module.state_dict().items()
+    }
 
 
 def _improves(value: float, best: float) -> bool:

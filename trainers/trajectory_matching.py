@@ -277,5 +277,7 @@ class TrajectoryMatchingTrainer(Trainer):
             metrics=metrics,
             history=history,
             # the application scores the per-episode mixture as T_mixture (lfd_torch.train)
-            policy_suffix="_mixture_stationary" if out.weights is not None else "",
+            # MMP: its T is the reward's (re-optimised with the true model); the policy of its
+            # last solve (under the setting's solver: LSPI without the model) is T_solver
+            policy_suffix="_mixture_stationary" if out.weights is not None else "_solver",
         )
