@@ -29,9 +29,9 @@ import torch
 from torch import Tensor
 
 from envs import make_garnet
-from lfd_torch.data import sample_mdp, uniform_policy
+from lfd_torch.data import uniform_policy
 from lfd_torch.experiments.figures import Sweep
-from lfd_torch.experiments.runner import Unit, data_seed
+from lfd_torch.experiments.runner import Unit, unit_data
 from lfd_torch.features import RBFFeatures, StateFeatures
 from lfd_torch.train import Evaluator, garnet_problem
 from trainers import Batch, MWALTrainer
@@ -99,17 +99,7 @@ def main() -> None:
     for p in range(args.variants):
         g = make_garnet(2, gamma=sweep.gamma, seed=p)
         ev = Evaluator(g.mdp)
-        rng = np.random.default_rng(data_seed(sweep, Unit(9, p, 0), args.h_e))
-        d_e = sample_mdp(
-            g.mdp, g.expert_policy, n_trajectories=sweep.l_e, horizon=args.h_e, rng=rng
-        )
-        d_ne = sample_mdp(
-            g.mdp,
-            uniform_policy(g.n_states, g.n_actions),
-            n_trajectories=sweep.l_ne,
-            horizon=sweep.h_ne,
-            rng=rng,
-        )
+        d_e, d_ne = unit_data(sweep, Unit(9, p, 0), g, args.h_e)
         prob = garnet_problem(g, d_e, d_ne, sweep.gamma)
         batch = Batch(prob.expert, prob.transitions, g.n_actions, sweep.gamma, g.n_states)
         rbf = RBFFeatures(g.coords)

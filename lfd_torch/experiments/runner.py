@@ -67,12 +67,25 @@ def data_seed(sweep: Sweep, unit: Unit, h_e: int) -> int:
     return zlib.crc32(blob)
 
 
+def unit_data(sweep: Sweep, unit: Unit, garnet: Any, h_e: int) -> tuple[Any, Any]:
+    """The data set ``(D_E, D_NE)`` of ``unit`` at ``H_E = h_e`` on its Garnet: expert
+    trajectories, then uniform-policy ones, from the generator seeded by :func:`data_seed`."""
+    from lfd_torch.data import sample_mdp, uniform_policy
+
+    rng = np.random.default_rng(data_seed(sweep, unit, h_e))
+    d_e = sample_mdp(
+        garnet.mdp, garnet.expert_policy, n_trajectories=sweep.l_e, horizon=h_e, rng=rng
+    )
+    uniform = uniform_policy(garnet.n_states, garnet.n_actions)
+    d_ne = sample_mdp(garnet.mdp, uniform, n_trajectories=sweep.l_ne, horizon=sweep.h_ne, rng=rng)
+    return d_e, d_ne
+
+
 def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> list[dict[str, Any]]:
     """Every algorithm and H_E of ``sweep`` on Garnet ``unit.garnet``, data set ``unit.dataset``."""
     import torch
 
     from envs import make_garnet
-    from lfd_torch.data import sample_mdp, uniform_policy
     from lfd_torch.train import Evaluator, TrainConfig, fit_problem, garnet_problem
 
     torch.set_num_threads(threads)
@@ -80,17 +93,10 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
     # the Garnet depends on (figure's d, p) only: figures 7-10 share their d=2 Garnets
     garnet = make_garnet(fig.d, gamma=sweep.gamma, seed=unit.garnet)
     evaluator = Evaluator(garnet.mdp)
-    uniform = uniform_policy(garnet.n_states, garnet.n_actions)
     records: list[dict[str, Any]] = []
     for h_e in sweep.h_grid:
         seed = data_seed(sweep, unit, h_e)
-        rng = np.random.default_rng(seed)
-        d_e = sample_mdp(
-            garnet.mdp, garnet.expert_policy, n_trajectories=sweep.l_e, horizon=h_e, rng=rng
-        )
-        d_ne = sample_mdp(
-            garnet.mdp, uniform, n_trajectories=sweep.l_ne, horizon=sweep.h_ne, rng=rng
-        )
+        d_e, d_ne = unit_data(sweep, unit, garnet, h_e)
         problem = garnet_problem(garnet, d_e, d_ne, sweep.gamma)
         # fits run on this data set, by config, with their seconds (reused fits included)
         fitted: dict[str, tuple[Any, float]] = {}
