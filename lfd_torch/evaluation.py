@@ -63,8 +63,10 @@ def per_garnet_stats(t: np.ndarray | Tensor) -> tuple[float, float]:
     """From ``T[p, q]`` (Garnet p, data set q): the mean over all (p, q) and the paper's
     ``std_A``, the mean over Garnets of the standard deviation over data sets.
 
-    The std uses ``ddof=1`` (the sample std, as MATLAB's ``std`` in the authors' code); a single
-    data set per Garnet has no spread and gives ``std_A = 0``.
+    The std over data sets is the population std (``ddof=0``), the paper's
+    ``std_A^p = ((1/10) sum_q (T^{p,q} - T^p)^2)^(1/2)`` (Section V-B prints its factor 1/10; the
+    subtraction of the mean is lost in the typesetting); a single data set per Garnet has no
+    spread and gives ``std_A = 0``.
     """
     arr = np.asarray(t.detach().cpu() if isinstance(t, Tensor) else t, dtype=np.float64)
     if arr.ndim != 2 or arr.size == 0:
@@ -73,5 +75,5 @@ def per_garnet_stats(t: np.ndarray | Tensor) -> tuple[float, float]:
         )
     if not np.isfinite(arr).all():
         raise ValueError("T contains NaN or inf")
-    std = arr.std(axis=1, ddof=1) if arr.shape[1] > 1 else np.zeros(arr.shape[0])
+    std = arr.std(axis=1)
     return float(arr.mean()), float(std.mean())

@@ -52,14 +52,15 @@ def only(rows: list[dict], **match: Any) -> dict:
 
 
 def test_hand_computed_mean_and_std() -> None:
-    # Garnet 0: mean 0.2, std 0.1; Garnet 1: mean 0.6, std 0.2 -> mean_T 0.4, std_A 0.15
+    # Garnet 0: mean 0.2, std sqrt(0.02 / 3); Garnet 1: mean 0.6, std sqrt(0.08 / 3) (the
+    # paper's 1/10 for 10 data sets: 1/3 here) -> mean_T 0.4, std_A (0.0816 + 0.1633) / 2
     t = [[0.1, 0.2, 0.3], [0.4, 0.6, 0.8]]
     recs = grid("CSI", t, seconds=2.0, T_policy=0.5) + grid("Classif", t, seconds=4.0)
     rows = A.summarize(recs)
     csi = only(rows, algo="CSI")
     assert (csi["n_garnets"], csi["n_datasets"], csi["n_runs"]) == (2, 3, 6)
     assert csi["mean_T"] == pytest.approx(0.4)
-    assert csi["std_A"] == pytest.approx(0.15)
+    assert csi["std_A"] == pytest.approx((np.sqrt(0.02 / 3) + np.sqrt(0.08 / 3)) / 2)
     assert (csi["mean_T"], csi["std_A"]) == pytest.approx(per_garnet_stats(np.array(t)))
     assert csi["mean_seconds"] == pytest.approx(2.0)
     assert csi["mean_T_policy"] == pytest.approx(0.5)
@@ -84,11 +85,11 @@ def test_single_dataset_per_garnet_has_zero_std() -> None:
 
 
 def test_ragged_garnets() -> None:
-    # Garnet 0: 3 data sets, std 0.1; Garnet 1: one data set, std 0 -> std_A 0.05
+    # Garnet 0: 3 data sets, std sqrt(0.02 / 3); Garnet 1: one data set, std 0
     row = A.summarize(grid("MMP", [[0.1, 0.2, 0.3], [0.5]]))[0]
     assert (row["n_garnets"], row["n_datasets"], row["n_runs"]) == (2, 3, 4)
     assert row["mean_T"] == pytest.approx(1.1 / 4)  # pooled over all (p, q)
-    assert row["std_A"] == pytest.approx(0.05)
+    assert row["std_A"] == pytest.approx(np.sqrt(0.02 / 3) / 2)
     assert row["ci_low"] <= row["mean_T"] <= row["ci_high"]
 
 
@@ -216,9 +217,10 @@ SETTING_1 = {
     "RCAL": 0.085,
     "Classif": 0.3,
     "Tree": 0.35,
-    "Proj": [0.5, 0.4, 0.3],
-    "MWAL": [0.4, 0.2, 0.1],
-    "MMP": [0.4, 0.2, 0.1],
+    # worse than CSI/SCIRL at small H_E, within 20% of SCIRL at the largest, below the IL ones
+    "Proj": [0.28, 0.2, 0.12],
+    "MWAL": [0.25, 0.12, 0.055],
+    "MMP": [0.25, 0.12, 0.058],
 }
 SETTING_2 = {
     **SETTING_1,
@@ -272,6 +274,32 @@ def test_claims_partly_and_contradicted_parts() -> None:
     rows = [r for r in paper_like() if r["figure"] != 10]
     rows += rows_of(10, {**SETTING_4, "SCIRL": 0.05, "Tree": 0.1})
     assert verdicts(rows)[4] == "contradicted (0/2 parts)"
+
+
+def part(rows: list[dict], pid: str) -> bool | None:
+    claims = A.check_claims(rows)
+    return {p["id"]: p["holds"] for c in claims for p in c["parts"]}[pid]
+
+
+def test_claim_rules_follow_the_papers_wording() -> None:
+    base = paper_like()
+
+    def fig(f: int, **change: Any) -> list[dict]:
+        table = {6: SETTING_1, 7: SETTING_1, 8: SETTING_2, 9: SETTING_3, 10: SETTING_4}[f]
+        return [r for r in base if r["figure"] != f] + rows_of(f, {**table, **change}, FAST)
+
+    # 1.7 "MMP and MWAL obtain the same performance at large H_E": a leader all along holds,
+    # one that stays 30% above the better of CSI/SCIRL at H_E = 200 does not
+    assert part(fig(7, MMP=[0.01, 0.01, 0.01]), "1.7") is True
+    assert part(fig(7, MWAL=[0.25, 0.12, 0.065]), "1.7") is False  # 0.065 > 1.2 * 0.05
+    # 1.8 "IRL algorithms outperform IL algorithms except RCAL": all five, Proj included
+    assert part(fig(7, Proj=[0.5, 0.4, 0.3]), "1.8") is False  # Proj 0.4 > Classif 0.3
+    # 2.1 SCIRL against the other IRL algorithms of fig 8, not against itself in fig 7
+    assert part(fig(8, SCIRL=0.15, MMP=[0.2, 0.1, 0.05]), "2.1") is False  # MMP avg 0.117
+    assert part(fig(8, SCIRL=0.15), "2.1") is True
+    # 2.4 CSI's loss comes from its regression step: RCAL, its first step, below CSI
+    assert part(fig(8, RCAL=0.25), "2.4") is False
+    assert part(base, "2.4") is True
 
 
 def test_claims_not_tested_when_figures_missing() -> None:

@@ -73,10 +73,11 @@ def test_invalid_inputs_are_rejected(rng: np.random.Generator) -> None:
 
 
 def test_per_garnet_stats_by_hand() -> None:
-    # Garnet 0: T = 1, 3 (mean 2, sample std sqrt(2)); Garnet 1: T = 2, 2 (std 0).
+    # Garnet 0: T = 1, 3 (mean 2, the paper's std ((1/2)(1 + 1))^(1/2) = 1); Garnet 1: T = 2, 2
+    # (std 0): std_A = (1 + 0) / 2
     mean, std = E.per_garnet_stats(np.array([[1.0, 3.0], [2.0, 2.0]]))
     assert mean == pytest.approx(2.0)
-    assert std == pytest.approx(np.sqrt(2.0) / 2)
+    assert std == pytest.approx(0.5)
     assert E.per_garnet_stats(np.array([[0.5], [1.5]])) == (1.0, 0.0)
     with pytest.raises(ValueError, match="n_garnets, n_datasets"):
         E.per_garnet_stats(np.array([1.0, 2.0]))

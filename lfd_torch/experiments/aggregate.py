@@ -34,7 +34,6 @@ __all__ = [
     "BOOTSTRAP_SAMPLES",
     "MATCH_TOL",
     "UNCHANGED_TOL",
-    "SCIRL_STAYS_GOOD_RATIO",
     "load_records",
     "summarize",
     "write_summary_csv",
@@ -70,12 +69,13 @@ BOOTSTRAP_SAMPLES = 2000
 """Resamples of the Garnets behind ``ci_low`` / ``ci_high``."""
 CI_LEVEL = 0.95
 
+# The paper states its claims in words; these tolerances are this project's choices (the paper
+# gives none), printed in every part that uses them.
 MATCH_TOL = 0.20
-""""RCAL matches / equals CSI": ``|T_RCAL - T_CSI| <= MATCH_TOL * T_CSI`` (claims 1, 3)."""
+""""Same performance": ``|T_RCAL - T_CSI| <= MATCH_TOL * T_CSI`` (claims 1, 3), and MMP / MWAL
+at most ``MATCH_TOL`` above the better of CSI / SCIRL at the largest H_E (claim 1)."""
 UNCHANGED_TOL = 0.20
 """"Tree and Classif unchanged" from Fig. 7 to Fig. 8: ``|T_8 - T_7| <= UNCHANGED_TOL * T_7``."""
-SCIRL_STAYS_GOOD_RATIO = 1.5
-""""SCIRL stays good" in Fig. 8: ``T_8 <= SCIRL_STAYS_GOOD_RATIO * T_7``."""
 
 IRL_SCORE = ("CSI", "SCIRL")  # the score-based IRL algorithms of the paper
 MATCHING = ("Proj", "MWAL", "MMP")  # the trajectory-matching family
@@ -88,14 +88,20 @@ _MARKERS = ("o", "s", "^", "v", "D", "P", "X", "*", "h", "<", ">")
 
 
 def load_records(path: PathLike) -> list[dict[str, Any]]:
-    """The records of a ``results.jsonl`` file, one JSON object a line, in file order.
+    """The records of a ``results.jsonl`` file (or a gzipped ``results.jsonl.gz``), one JSON
+    object a line, in file order.
 
     Blank lines are skipped. A last line that does not parse is a write cut short by a kill and is
     ignored (with a warning); any other corrupt line, a line that is not a JSON object, or one
     lacking a key of ``REQUIRED_KEYS`` raises ``ValueError`` naming its line number.
     """
     path = Path(path)
-    lines = path.read_text().split("\n")
+    if path.suffix == ".gz":
+        import gzip
+
+        lines = gzip.decompress(path.read_bytes()).decode().split("\n")
+    else:
+        lines = path.read_text().split("\n")
     last = max((i for i, line in enumerate(lines) if line.strip()), default=-1)
     records: list[dict[str, Any]] = []
     for i, line in enumerate(lines):
@@ -180,7 +186,7 @@ def summarize(records: Sequence[dict[str, Any]], *, seed: int = 0) -> list[dict[
     - Records whose ``T`` is null, NaN or infinite are left out of every statistic and counted in
       ``n_nonfinite``; a group with no finite ``T`` keeps its row with empty statistics.
     - Ragged data (Garnets with different numbers of data sets) is handled per Garnet, with no
-      padding: ``per_garnet_stats`` of each Garnet's row gives its mean and std (ddof=1, 0 for a
+      padding: ``per_garnet_stats`` of each Garnet's row gives its mean and std (ddof=0, 0 for a
       single data set); ``std_A`` is the mean of those stds over Garnets and ``mean_T`` the mean
       over all (p, q) pooled. On rectangular data this is exactly ``per_garnet_stats(T[p, q])``.
     - ``n_datasets`` is the largest number of data sets of one Garnet; ``n_runs`` the number of
@@ -487,7 +493,10 @@ def _claim1_small_h(rs: _Rows, f: int) -> Part:
 
 
 def _claim1_catch_up(rs: _Rows, f: int) -> Part:
-    name = f"fig {f}: MMP and MWAL catch up with the best of CSI/SCIRL as H_E grows"
+    name = (
+        f"fig {f}: MMP and MWAL reach the performance of CSI/SCIRL at the largest H_E "
+        f"(within {MATCH_TOL:.0%} of the better of the two, or below it)"
+    )
     algos = ("CSI", "SCIRL", "MMP", "MWAL")
     hs, missing = rs.common_h(f, algos, "mean_T")
     if not missing and len(hs) < 2:
@@ -496,15 +505,20 @@ def _claim1_catch_up(rs: _Rows, f: int) -> Part:
         return _untested(name, missing)
     h0, h1 = hs[0], hs[-1]
 
+    def best(h: int) -> float:
+        return min(rs.at(f, b, h, "mean_T") for b in IRL_SCORE)
+
     def gap(a: str, h: int) -> float:
-        return rs.at(f, a, h, "mean_T") - min(rs.at(f, b, h, "mean_T") for b in IRL_SCORE)
+        return rs.at(f, a, h, "mean_T") - best(h)
 
     gaps = {a: (gap(a, h0), gap(a, h1)) for a in ("MMP", "MWAL")}
     text = ", ".join(f"{a} {g0:.3g} -> {g1:.3g}" for a, (g0, g1) in gaps.items())
+    bar = MATCH_TOL * best(h1)
     return _part(
         name,
-        all(g1 < g0 for g0, g1 in gaps.values()),
-        f"fig {f}, T minus best of CSI/SCIRL, H_E {h0} -> {h1}: {text}",
+        all(g1 <= bar for _, g1 in gaps.values()),
+        f"fig {f}, T minus best of CSI/SCIRL, H_E {h0} -> {h1}: {text} "
+        f"(needs <= {bar:.3g} at H_E {h1})",
     )
 
 
@@ -516,13 +530,20 @@ def _claim1(rs: _Rows) -> list[Part]:
             _claim1_catch_up(rs, f),
             _below(
                 rs,
-                f"fig {f}: CSI and SCIRL below Classif and Tree on average",
+                f"fig {f}: every IRL algorithm (CSI, SCIRL, Proj, MWAL, MMP) below the IL "
+                "ones other than RCAL (Classif, Tree) on average",
                 f,
-                IRL_SCORE,
+                IRL_ALL,
                 ("Classif", "Tree"),
             ),
             _within(
-                rs, f"fig {f}: RCAL within {MATCH_TOL:.0%} of CSI", f, "RCAL", "CSI", MATCH_TOL
+                rs,
+                f"fig {f}: RCAL within {MATCH_TOL:.0%} of CSI (equal by construction when CSI's "
+                "head is J*, Theorem 2)",
+                f,
+                "RCAL",
+                "CSI",
+                MATCH_TOL,
             ),
             _below(
                 rs,
@@ -537,16 +558,13 @@ def _claim1(rs: _Rows) -> list[Part]:
 
 
 def _claim2(rs: _Rows) -> list[Part]:
-    r = SCIRL_STAYS_GOOD_RATIO
     return [
-        _across(
+        _below(
             rs,
-            f"SCIRL in fig 8 within {r:g}x of fig 7",
-            "SCIRL",
-            7,
+            "fig 8: SCIRL below the other IRL algorithms (CSI, Proj, MWAL, MMP)",
             8,
-            lambda t7, t8: t8 <= r * t7,
-            f"needs fig 8 <= {r:g} x fig 7",
+            ("SCIRL",),
+            ("CSI", *MATCHING),
         ),
         _all_of(
             "Proj, MWAL, MMP worse in fig 8 than in fig 7",
@@ -564,7 +582,13 @@ def _claim2(rs: _Rows) -> list[Part]:
             lambda t7, t8: t8 > t7,
             "needs fig 8 > fig 7",
         ),
-        _below(rs, "RCAL below Classif in fig 8", 8, ("RCAL",), ("Classif",)),
+        _below(
+            rs,
+            "fig 8: RCAL (CSI's first step) below CSI: the loss is CSI's regression step",
+            8,
+            ("RCAL",),
+            ("CSI",),
+        ),
         _all_of(
             f"Tree and Classif within {UNCHANGED_TOL:.0%} of fig 7",
             [
@@ -592,7 +616,15 @@ def _claim3(rs: _Rows) -> list[Part]:
             ("CSI",),
             ("SCIRL", *MATCHING),
         ),
-        _within(rs, f"fig 9: RCAL within {MATCH_TOL:.0%} of CSI", 9, "RCAL", "CSI", MATCH_TOL),
+        _within(
+            rs,
+            f"fig 9: RCAL within {MATCH_TOL:.0%} of CSI (equal by construction when CSI's head "
+            "is J*, Theorem 2)",
+            9,
+            "RCAL",
+            "CSI",
+            MATCH_TOL,
+        ),
     ]
 
 
@@ -644,14 +676,15 @@ _CLAIMS: tuple[tuple[int, str, Callable[[_Rows], list[Part]]], ...] = (
     (
         1,
         "Setting 1 (figs 6, 7): CSI and SCIRL beat Proj/MWAL/MMP at small H_E; MMP and MWAL "
-        "catch up as H_E grows; IRL beats IL except RCAL, which matches CSI; Classif, RCAL, "
+        "reach them as H_E grows; IRL beats IL except RCAL, which matches CSI; Classif, RCAL, "
         "SCIRL, Tree, CSI have low std, MMP, MWAL, Proj do not",
         _claim1,
     ),
     (
         2,
-        "Setting 2 (fig 8 vs fig 7): SCIRL stays good; MMP, MWAL, Proj degrade; CSI suffers; "
-        "RCAL good; Tree and Classif unchanged",
+        "Setting 2 (fig 8 vs fig 7): SCIRL good against the other IRL algorithms; MMP, MWAL, "
+        "Proj degrade; CSI suffers, from its regression step (RCAL, its first step, does well); "
+        "Tree and Classif unchanged",
         _claim2,
     ),
     (3, "Setting 3 (fig 9): CSI best among IRL algorithms; RCAL equal to CSI", _claim3),
@@ -696,16 +729,22 @@ def check_claims(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
 
     Claim 1, setting 1, tested separately in fig 6 and fig 7 (5 parts each, 10 in all):
       (a) at the smallest shared H_E, max(T_CSI, T_SCIRL) < min(T_Proj, T_MWAL, T_MMP);
-      (b) for each of MMP and MWAL, its gap T_X - min(T_CSI, T_SCIRL) is smaller at the largest
-          shared H_E than at the smallest (needs two H_E values);
-      (c) CSI and SCIRL below Classif and Tree on average;
-      (d) |T_RCAL - T_CSI| <= MATCH_TOL * T_CSI on average;
+      (b) "when the number of expert data grows, MMP and MWAL manage to obtain the same
+          performance as CSI and SCIRL": at the largest shared H_E, T_X - min(T_CSI, T_SCIRL)
+          <= MATCH_TOL * min(T_CSI, T_SCIRL) for X = MMP and MWAL (needs two H_E values; the
+          gaps at the smallest H_E are printed too);
+      (c) "IRL algorithms outperform IL algorithms at the exception of RCAL": every one of CSI,
+          SCIRL, Proj, MWAL, MMP below Classif and Tree on average;
+      (d) |T_RCAL - T_CSI| <= MATCH_TOL * T_CSI on average (with CSI's exact J* head the two
+          policies are the same by construction: a check of the implementation);
       (e) std_A of Classif, RCAL, SCIRL, Tree, CSI below that of MMP, MWAL, Proj on average.
     Claim 2, fig 8 against fig 7, each algorithm averaged over the H_E both figures share:
-      (a) T_SCIRL(8) <= SCIRL_STAYS_GOOD_RATIO * T_SCIRL(7);
+      (a) "SCIRL manages to obtain good results ... compared with the other IRL algorithms":
+          SCIRL below each of CSI, Proj, MWAL, MMP in fig 8;
       (b) T_X(8) > T_X(7) for each of Proj, MWAL, MMP;
-      (c) T_CSI(8) > T_CSI(7);
-      (d) RCAL below Classif in fig 8;
+      (c) "CSI suffers": T_CSI(8) > T_CSI(7);
+      (d) "RCAL that is used as the first step of CSI performs well, and thus the bad
+          performance of CSI comes from the regression step": RCAL below CSI in fig 8;
       (e) |T_X(8) - T_X(7)| <= UNCHANGED_TOL * T_X(7) for Tree and Classif.
     Claim 3, fig 9: (a) CSI below each of SCIRL, Proj, MWAL, MMP; (b) RCAL within MATCH_TOL of
       CSI as in 1(d).
