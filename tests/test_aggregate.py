@@ -302,6 +302,50 @@ def test_claim_rules_follow_the_papers_wording() -> None:
     assert part(base, "2.4") is True
 
 
+def test_paired_interval_by_hand() -> None:
+    # two Garnets, differences 1 and 3: the bootstrap means are 1, 2 or 3 (probability 1/4,
+    # 1/2, 1/4), so the 95% percentile interval is [1, 3] around the mean difference 2
+    pair = A._paired({0: 1.0, 1: 3.0, 7: 9.0}, {0: 0.0, 1: 0.0})
+    assert pair == {"diff": 2.0, "low": 1.0, "high": 3.0, "n": 2}
+    assert A._paired({0: 1.0}, {0: 0.0}) is None  # one shared Garnet: no interval
+    assert A._paired(None, {0: 0.0}) is None
+
+
+def with_garnets(rows: list[dict], figure: int, noise: dict[str, list[float]]) -> list[dict]:
+    """Per-Garnet T for ``figure``'s rows: the row's mean plus ``noise[algo]`` (mean zero)."""
+    out = []
+    for r in rows:
+        r = dict(r)
+        if r["figure"] == figure:
+            e = noise.get(r["algo"], [0.0] * 4)
+            r["per_garnet"] = {"mean_T": {p: r["mean_T"] + v for p, v in enumerate(e)}}
+        out.append(r)
+    return out
+
+
+def test_claim_margins_from_paired_garnets() -> None:
+    base = [r for r in paper_like() if r["figure"] != 9]
+    noise = {"SCIRL": [0.1, -0.1, 0.1, -0.1]}
+    # CSI 0.1 against SCIRL 0.12: below on average, but the Garnets disagree -> within noise
+    close = with_garnets(base + rows_of(9, {**SETTING_3, "SCIRL": 0.12}), 9, noise)
+    p31 = next(p for c in A.check_claims(close) for p in c["parts"] if p["id"] == "3.1")
+    assert p31["holds"] is True and p31["margin"] == "within noise"
+    assert "CSI - SCIRL: -0.02, paired 95% CI [-0.12, 0.08] over 4 Garnets" in p31["numbers"]
+    assert verdicts(close)[3] == "supported; within noise: 3.1"
+    # SCIRL 0.3: every Garnet agrees -> clear, and the verdict carries no note
+    far = with_garnets(base + rows_of(9, SETTING_3), 9, noise)
+    p31 = next(p for c in A.check_claims(far) for p in c["parts"] if p["id"] == "3.1")
+    assert p31["margin"] == "clear" and verdicts(far)[3] == "supported"
+
+
+def test_summary_rows_carry_per_garnet_values() -> None:
+    t = [[0.1, 0.2, 0.3], [0.4, 0.6, 0.8]]
+    row = A.summarize(grid("CSI", t, seconds=2.0))[0]
+    assert row["per_garnet"]["mean_T"] == pytest.approx({0: 0.2, 1: 0.6})
+    assert row["per_garnet"]["std_A"] == pytest.approx({0: np.sqrt(0.02 / 3), 1: np.sqrt(0.08 / 3)})
+    assert row["per_garnet"]["mean_seconds"] == {0: 2.0, 1: 2.0}
+
+
 def test_claims_not_tested_when_figures_missing() -> None:
     v = verdicts([])
     assert all(s.startswith("not tested (missing: ") for s in v.values()), v

@@ -212,6 +212,7 @@ def summarize(records: Sequence[dict[str, Any]], *, seed: int = 0) -> list[dict[
         recs = list(groups[key].values())
         spec = FIGURES.get(figure)
         per_garnet: dict[int, list[float]] = {}
+        seconds: dict[int, list[float]] = {}
         n_nonfinite = 0
         for (garnet, _), rec in sorted(groups[key].items()):
             t = _finite(rec["T"])
@@ -219,6 +220,9 @@ def summarize(records: Sequence[dict[str, Any]], *, seed: int = 0) -> list[dict[
                 n_nonfinite += 1
             else:
                 per_garnet.setdefault(garnet, []).append(t)
+            sec = _finite(rec.get("seconds"))
+            if sec is not None:
+                seconds.setdefault(garnet, []).append(sec)
         row: dict[str, Any] = {
             "figure": figure,
             "setting": _single(
@@ -243,6 +247,13 @@ def summarize(records: Sequence[dict[str, Any]], *, seed: int = 0) -> list[dict[
             row["mean_T"] = float(sums.sum() / counts.sum())
             row["std_A"] = float(np.mean([s for _, s in stats]))
             row["ci_low"], row["ci_high"] = _bootstrap_ci(sums, counts, np.random.default_rng(seed))
+        # per-Garnet values of each statistic, for the paired comparisons of check_claims (not a
+        # CSV column)
+        row["per_garnet"] = {
+            "mean_T": {p: float(np.mean(v)) for p, v in per_garnet.items()},
+            "std_A": {p: float(np.std(v)) for p, v in per_garnet.items()},  # ddof=0, as above
+            "mean_seconds": {p: float(np.mean(v)) for p, v in seconds.items()},
+        }
         row["mean_seconds"] = _mean(r.get("seconds") for r in recs)
         row["mean_T_policy"] = _mean(r.get("T_policy") for r in recs)
         row["mean_T_mixture"] = _mean(r.get("T_mixture") for r in recs)
@@ -379,12 +390,63 @@ class _Rows:
     def avg(self, figure: int, algo: str, hs: Sequence[int], stat: str) -> float:
         return float(np.mean([self.at(figure, algo, h, stat) for h in hs]))
 
+    def per_garnet(
+        self, figure: int, algo: str, hs: Sequence[int], stat: str
+    ) -> dict[int, float] | None:
+        """Per Garnet, ``stat`` averaged over ``hs`` (Garnets present at every one of them);
+        None when the rows carry no per-Garnet values (summary rows read back from a CSV)."""
+        tables = [self.cells[(figure, algo, h)].get("per_garnet", {}).get(stat) for h in hs]
+        if any(t is None for t in tables) or not tables:
+            return None
+        shared = set.intersection(*(set(t) for t in tables))
+        return {p: float(np.mean([t[p] for t in tables])) for p in sorted(shared)}
+
+
+def _paired(a: dict[int, float] | None, b: dict[int, float] | None) -> dict[str, Any] | None:
+    """The mean over shared Garnets of ``a_p - b_p`` and its 95% percentile bootstrap interval
+    (Garnets resampled with replacement, ``BOOTSTRAP_SAMPLES`` times, a fixed seed); None
+    without per-Garnet values or with fewer than two shared Garnets."""
+    if a is None or b is None:
+        return None
+    shared = sorted(set(a) & set(b))
+    if len(shared) < 2:
+        return None
+    d = np.array([a[p] - b[p] for p in shared])
+    idx = np.random.default_rng(0).integers(0, len(d), size=(BOOTSTRAP_SAMPLES, len(d)))
+    alpha = (1.0 - CI_LEVEL) / 2.0
+    low, high = np.quantile(d[idx].mean(axis=1), [alpha, 1.0 - alpha])
+    return {"diff": float(d.mean()), "low": float(low), "high": float(high), "n": len(shared)}
+
+
+def _margin(pair: dict[str, Any] | None, label: str) -> tuple[str | None, str]:
+    """``clear`` when the paired interval of ``label`` (a difference) excludes 0, ``within
+    noise`` when it contains it; and the text that reports it."""
+    if pair is None:
+        return None, ""
+    clear = pair["low"] > 0 or pair["high"] < 0
+    return ("clear" if clear else "within noise"), (
+        f"; {label}: {pair['diff']:.3g}, paired 95% CI [{pair['low']:.3g}, {pair['high']:.3g}] "
+        f"over {pair['n']} Garnets"
+    )
+
 
 Part = dict[str, Any]
 
 
-def _part(name: str, holds: bool | None, numbers: str, missing: Sequence[str] = ()) -> Part:
-    return {"part": name, "holds": holds, "numbers": numbers, "missing": list(missing)}
+def _part(
+    name: str,
+    holds: bool | None,
+    numbers: str,
+    missing: Sequence[str] = (),
+    margin: str | None = None,
+) -> Part:
+    return {
+        "part": name,
+        "holds": holds,
+        "numbers": numbers,
+        "missing": list(missing),
+        "margin": margin,
+    }
 
 
 def _untested(name: str, missing: Sequence[str]) -> Part:
@@ -416,16 +478,31 @@ def _below(
     high: Sequence[str],
     stat: str = "mean_T",
     unit: str = "",
+    at_h: int | None = None,
 ) -> Part:
     """Every algorithm of ``low`` strictly below every one of ``high`` (max < min), ``stat``
-    averaged over the H_E values they share."""
-    vals, hs, missing = _averages(rs, figure, [*low, *high], stat)
-    if vals is None:
+    averaged over the H_E values they share (or at ``at_h`` only). The decisive pair (the
+    highest of ``low`` against the lowest of ``high``) gets a paired Garnet-bootstrap interval
+    of its difference: the margin is ``clear`` when it excludes 0."""
+    algos = [*low, *high]
+    hs, missing = rs.common_h(figure, algos, stat)
+    if not missing and at_h is not None:
+        hs = [at_h] if at_h in hs else []
+        missing = [] if hs else [f"fig {figure} H_E {at_h} for {', '.join(algos)}"]
+    if missing:
         return _untested(name, missing)
+    vals = {a: rs.avg(figure, a, hs, stat) for a in algos}
     lo, hi = {a: vals[a] for a in low}, {a: vals[a] for a in high}
-    holds = max(lo.values()) < min(hi.values())
+    top, bottom = max(lo, key=lo.__getitem__), min(hi, key=hi.__getitem__)
+    holds = lo[top] < hi[bottom]
+    pair = _paired(rs.per_garnet(figure, top, hs, stat), rs.per_garnet(figure, bottom, hs, stat))
+    margin, text = _margin(pair, f"{top} - {bottom}")
+    where = f"H_E {at_h}" if at_h is not None else _hs(hs)
     return _part(
-        name, holds, f"fig {figure}, {stat}, {_hs(hs)}: {_fmt(lo, unit)} vs {_fmt(hi, unit)}"
+        name,
+        holds,
+        f"fig {figure}, {stat}, {where}: {_fmt(lo, unit)} vs {_fmt(hi, unit)}{text}",
+        margin=margin,
     )
 
 
@@ -452,8 +529,11 @@ def _across(
     fig_b: int,
     test: Callable[[float, float], bool],
     rule: str,
+    paired: bool = True,
 ) -> Part:
-    """``test(T in fig_a, T in fig_b)`` for one algorithm, T averaged over the H_E both share."""
+    """``test(T in fig_a, T in fig_b)`` for one algorithm, T averaged over the H_E both share;
+    with ``paired`` (a test of direction), the paired Garnet-bootstrap interval of
+    ``T(fig_b) - T(fig_a)`` over the Garnets both figures hold gives the margin."""
     hs_a, miss_a = rs.common_h(fig_a, [algo], "mean_T")
     hs_b, miss_b = rs.common_h(fig_b, [algo], "mean_T")
     if miss_a or miss_b:
@@ -462,19 +542,34 @@ def _across(
     if not hs:
         return _untested(name, [f"H_E shared by fig {fig_a} and fig {fig_b} for {algo}"])
     t_a, t_b = rs.avg(fig_a, algo, hs, "mean_T"), rs.avg(fig_b, algo, hs, "mean_T")
+    margin, text = None, ""
+    if paired:
+        pair = _paired(
+            rs.per_garnet(fig_b, algo, hs, "mean_T"), rs.per_garnet(fig_a, algo, hs, "mean_T")
+        )
+        margin, text = _margin(pair, f"fig {fig_b} - fig {fig_a}")
     return _part(
         name,
         bool(test(t_a, t_b)),
-        f"{algo} mean_T {_hs(hs)}: fig {fig_a} {t_a:.3g}, fig {fig_b} {t_b:.3g} ({rule})",
+        f"{algo} mean_T {_hs(hs)}: fig {fig_a} {t_a:.3g}, fig {fig_b} {t_b:.3g} ({rule}){text}",
+        margin=margin,
     )
 
 
 def _all_of(name: str, parts: Sequence[Part]) -> Part:
-    """One part made of sub-parts that must all hold (untested if any is)."""
+    """One part made of sub-parts that must all hold (untested if any is); its margin is
+    ``within noise`` when any sub-part's is."""
     missing = [m for p in parts for m in p["missing"]]
     if missing:
         return _untested(name, missing)
-    return _part(name, all(p["holds"] for p in parts), "; ".join(p["numbers"] for p in parts))
+    margins = [p["margin"] for p in parts if p["margin"] is not None]
+    margin = None if not margins else ("within noise" if "within noise" in margins else "clear")
+    return _part(
+        name,
+        all(p["holds"] for p in parts),
+        "; ".join(p["numbers"] for p in parts),
+        margin=margin,
+    )
 
 
 def _claim1_small_h(rs: _Rows, f: int) -> Part:
@@ -482,14 +577,7 @@ def _claim1_small_h(rs: _Rows, f: int) -> Part:
     hs, missing = rs.common_h(f, IRL_ALL, "mean_T")
     if missing:
         return _untested(name, missing)
-    h = hs[0]
-    lo = {a: rs.at(f, a, h, "mean_T") for a in IRL_SCORE}
-    hi = {a: rs.at(f, a, h, "mean_T") for a in MATCHING}
-    return _part(
-        name,
-        max(lo.values()) < min(hi.values()),
-        f"fig {f}, mean_T at H_E {h}: {_fmt(lo)} vs {_fmt(hi)}",
-    )
+    return _below(rs, name, f, IRL_SCORE, MATCHING, at_h=hs[0])
 
 
 def _claim1_catch_up(rs: _Rows, f: int) -> Part:
@@ -600,6 +688,7 @@ def _claim2(rs: _Rows) -> list[Part]:
                     8,
                     lambda t7, t8: abs(t8 - t7) <= UNCHANGED_TOL * t7,
                     f"needs |fig 8 - fig 7| <= {UNCHANGED_TOL:.0%} of fig 7",
+                    paired=False,
                 )
                 for a in ("Tree", "Classif")
             ],
@@ -636,13 +725,20 @@ def _claim4(rs: _Rows) -> list[Part]:
     else:
         bar = min(vals["Classif"], vals["RCAL"])
         beats = [a for a in IRL_ALL if vals[a] < bar]
+        # decisive pair: the best IRL algorithm against the better of Classif and RCAL
+        best = min(IRL_ALL, key=vals.__getitem__)
+        il = min(("Classif", "RCAL"), key=vals.__getitem__)
+        pair = _paired(rs.per_garnet(10, best, hs, "mean_T"), rs.per_garnet(10, il, hs, "mean_T"))
+        margin, text = _margin(pair, f"{best} - {il}")
         first = _part(
             name,
             not beats,
             f"fig 10, mean_T, {_hs(hs)}: "
             f"{_fmt({a: vals[a] for a in IRL_ALL})} vs "
             f"{_fmt({a: vals[a] for a in ('Classif', 'RCAL')})}"
-            + (f"; below both: {', '.join(beats)}" if beats else ""),
+            + (f"; below both: {', '.join(beats)}" if beats else "")
+            + text,
+            margin=margin,
         )
     return [first, _below(rs, "fig 10: CSI below Tree", 10, ("CSI",), ("Tree",))]
 
@@ -701,15 +797,18 @@ def _verdict(parts: Sequence[Part]) -> str:
     note = f"not tested (missing: {', '.join(missing)})"
     if not tested:
         return note
+    noisy = [p["id"] for p in tested if p.get("margin") == "within noise"]
+    noise = f"; within noise: {', '.join(noisy)}" if noisy else ""
     if k == n:
-        return "supported"
+        return "supported" + noise
     head = "contradicted" if k == 0 else "partly supported"
     head += f" ({k}/{n} parts)"
-    return head if len(tested) == n else f"{head}; {n - len(tested)}/{n} parts {note}"
+    return (head if len(tested) == n else f"{head}; {n - len(tested)}/{n} parts {note}") + noise
 
 
 def _result(part: Part) -> str:
-    return {True: "holds", False: "fails", None: "not tested"}[part["holds"]]
+    result = {True: "holds", False: "fails", None: "not tested"}[part["holds"]]
+    return result + (" (within noise)" if part.get("margin") == "within noise" else "")
 
 
 def _body(part: Part) -> str:
@@ -754,6 +853,17 @@ def check_claims(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     Claim 5, one part per figure present (6-10): max(seconds of SCIRL, CSI) < min(seconds of
       Proj, MWAL, MMP), mean_seconds averaged over H_E; not tested when no figure is present.
 
+    Noise: a part that compares means in one direction (1.1, 1.3, 1.5, 1.6, 1.8, 1.10, 2.1-2.4,
+    3.1, 4.1, 4.2, claim 5) also gets the paired difference of its decisive pair (the highest of the
+    lower group against the lowest of the upper one; for 2.2-2.3 the algorithm in fig 8 against
+    itself in fig 7) per Garnet, over the Garnets both hold, with a 95% percentile bootstrap
+    interval over Garnets; its ``margin`` is "clear" when the interval excludes 0 and "within
+    noise" when it does not. The verdict is computed from the means as below; the parts within
+    noise are listed after it ("; within noise: 2.1, 2.2"). Rows without per-Garnet values (read
+    back from a CSV) get no margin. For 4.1 the decisive pair is the best IRL algorithm against
+    the better of Classif and RCAL. The tolerance parts (1.2, 1.4, 1.7, 1.9, 2.5, 3.2) have
+    none.
+
     A part whose figure, algorithms or H_E values are absent is untested, listing what is
     missing. Verdict of a claim with n parts, k of which hold: "supported" iff k = n;
     "contradicted (0/n parts)" when none of the tested parts holds; "partly supported (k/n
@@ -796,8 +906,10 @@ def write_claims_md(
         "# The paper's claims (SPEC section 8) against these results",
         "",
         "Verdicts are computed by `lfd_torch.experiments.aggregate.check_claims` from the "
-        "records, with the rules and thresholds in its docstring; never edit them by hand "
-        "(rerun `write_all`).",
+        "records, with the rules and thresholds in its docstring (the thresholds are this "
+        "project's choices: the paper states its claims in words); never edit them by hand "
+        "(rerun `write_all`). A comparison whose paired 95% Garnet-bootstrap interval "
+        "contains 0 is marked *within noise*.",
         "",
     ]
     if covered:
