@@ -1,10 +1,12 @@
 """Markdown tables of a sweep for the README: coverage, mean T, mean seconds and the claims.
 
-Reads ``OUT/results.jsonl`` (the records, any part of a sweep) and prints, per figure present:
+Reads ``OUT/results.jsonl`` (the records, any part of a sweep; ``OUT/results.jsonl.gz`` when
+that is what there is, as in ``docs/figures/paper``) and prints, per figure present:
 the Garnets and data sets the numbers rest on, mean T over every (Garnet, data set, H_E) of the
 grid, mean learner seconds per run, then the claims' verdicts as ``check_claims`` computes them.
 
     python scripts/readme_tables.py runs/bridging-paper
+    python scripts/readme_tables.py docs/figures/paper
 """
 
 from __future__ import annotations
@@ -38,7 +40,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path, help="a sweep's output directory")
     args = parser.parse_args()
-    rows = summarize(load_records(args.out / "results.jsonl"))
+    path = args.out / "results.jsonl"
+    if not path.exists() and path.with_suffix(".jsonl.gz").exists():
+        path = path.with_suffix(".jsonl.gz")
+    rows = summarize(load_records(path))
     print("Coverage:")
     for f, (p, q, n) in coverage(rows).items():
         print(f"- fig {f}: {p} Garnets x {q} data sets, {n} learner runs")

@@ -139,6 +139,16 @@ def test_load_records_ignores_truncated_last_line(tmp_path: Path) -> None:
     assert A.load_records(write_lines(tmp_path / "e.jsonl", [])) == []
 
 
+def test_load_records_reads_gzip(tmp_path: Path) -> None:
+    import gzip
+
+    recs = grid("CSI", [[0.1, 0.2], [0.3, 0.4]])
+    plain = write_lines(tmp_path / "r.jsonl", [json.dumps(r) for r in recs])
+    packed = tmp_path / "r.jsonl.gz"
+    packed.write_bytes(gzip.compress(plain.read_bytes()))
+    assert A.load_records(packed) == A.load_records(plain) == recs
+
+
 def test_load_records_corrupt_middle_line_names_it(tmp_path: Path) -> None:
     good = [json.dumps(r) for r in grid("CSI", [[0.1, 0.2]])]
     path = write_lines(tmp_path / "r.jsonl", [good[0], "", '{"figure": 7,', good[1]])
