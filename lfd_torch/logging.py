@@ -53,7 +53,9 @@ class RunLogger:
 
     @property
     def enabled(self) -> bool:
-        """Whether anything is written: work done only to be logged can be skipped when not."""
+        """Whether anything is written: work done only to be logged (the trainers' mid-training
+        evaluations) is skipped when not. A subclass that records in memory without a
+        ``logdir`` should return True here."""
         return self.logdir is not None
 
     @property

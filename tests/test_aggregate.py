@@ -348,6 +348,35 @@ def test_claim_margins_from_paired_garnets() -> None:
     assert p31["margin"] == "clear" and verdicts(far)[3] == "supported"
 
 
+def test_margin_of_a_group_is_its_least_clear_pair() -> None:
+    # fig 9: CSI 0.1 below SCIRL 0.3 on every Garnet; MMP 0.32 is further away on average but
+    # its Garnets spread across CSI's value: the part holds, and MMP's pair makes it noisy
+    base = [r for r in paper_like() if r["figure"] != 9]
+    rows = with_garnets(
+        base + rows_of(9, {**SETTING_3, "MMP": 0.32}), 9, {"MMP": [0.5, -0.5, 0.5, -0.5]}
+    )
+    p31 = next(p for c in A.check_claims(rows) for p in c["parts"] if p["id"] == "3.1")
+    assert p31["holds"] is True and p31["margin"] == "within noise"
+    assert "CSI - MMP: -0.22" in p31["numbers"]
+
+
+def test_margin_against_the_verdict_is_not_clear() -> None:
+    # 2.3 "CSI worse in fig 8": fig 7 on 4 Garnets (mean 0.25), fig 8 on 2 (mean 0.41): the
+    # means say it holds, but on the 2 shared Garnets fig 8 is lower: not a clear margin
+    def pg(rows: list[dict], f: int, algo: str, values: dict[int, float]) -> None:
+        for r in rows:
+            if r["figure"] == f and r["algo"] == algo:
+                r["mean_T"] = float(np.mean(list(values.values())))
+                r["per_garnet"] = {"mean_T": dict(values)}
+
+    rows = [dict(r) for r in paper_like()]
+    pg(rows, 7, "CSI", {0: 0.5, 1: 0.5, 2: 0.0, 3: 0.0})
+    pg(rows, 8, "CSI", {0: 0.4, 1: 0.42})
+    p23 = next(p for c in A.check_claims(rows) for p in c["parts"] if p["id"] == "2.3")
+    assert p23["holds"] is True and p23["margin"] == "within noise"
+    assert "fig 8 - fig 7: -0.09, paired 95% CI [-0.1, -0.08] over 2 Garnets" in p23["numbers"]
+
+
 def test_summary_rows_carry_per_garnet_values() -> None:
     t = [[0.1, 0.2, 0.3], [0.4, 0.6, 0.8]]
     row = A.summarize(grid("CSI", t, seconds=2.0))[0]

@@ -158,8 +158,10 @@ def test_best_iterate_snapshot_keeps_a_non_tensor_extra_state() -> None:
     part) trains: the best-iterate snapshot copies the dict instead of calling .detach() on it."""
 
     class Tagged(LinearScore):
+        extra = {"format": 1, "trees": [torch.arange(3)]}  # one object, as a fitted ensemble
+
         def get_extra_state(self) -> dict:
-            return {"format": 1, "trees": [torch.arange(3)]}
+            return self.extra
 
         def set_extra_state(self, state: dict) -> None:
             self.restored = state
@@ -168,6 +170,8 @@ def test_best_iterate_snapshot_keeps_a_non_tensor_extra_state() -> None:
     score = Tagged(TabularFeatures(100), 5)
     result = ClassifTrainer(score=score, steps=20).fit(batch)
     assert torch.equal(result.score.restored["trees"][0], torch.arange(3))
+    # the best iterate is a copy: a later change of the module's state cannot reach it
+    assert result.score.restored is not score.extra
 
 
 class ExplodingConstraint(RewardConstraint):

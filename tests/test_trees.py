@@ -342,3 +342,13 @@ def test_malformed_tree_score_states_are_refused() -> None:
     with pytest.raises(ValueError, match="not a tree score's state"):
         state["_extra_state"] = {"format": 1}
         TreeScore(None, CoordinateFeatures(g.coords), 5).load_state_dict(state)
+
+
+def test_tree_score_refuses_a_regressor_at_construction() -> None:
+    from sklearn.tree import DecisionTreeRegressor
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(size=(20, 2))
+    reg = TensorTree.from_sklearn(DecisionTreeRegressor(max_depth=2).fit(x, x[:, 0]))
+    with pytest.raises(ValueError, match="needs a classification tree"):
+        TreeScore(reg, CoordinateFeatures(x), 5)

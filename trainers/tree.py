@@ -36,6 +36,10 @@ class TreeScore(ScoreFunction):
         n_actions: int,
     ):
         super().__init__()
+        if isinstance(tree, TensorTree) and tree.classes is None:
+            raise ValueError(
+                "TreeScore needs a classification tree; this TensorTree is a regressor"
+            )
         self.tree = tree
         self.features = features
         self.n_actions = int(n_actions)

@@ -197,6 +197,8 @@ def summarize(records: Sequence[dict[str, Any]], *, seed: int = 0) -> list[dict[
       collapses to a point when all Garnets have the same mean (or there is one Garnet).
     - ``mean_seconds``, ``mean_T_policy``, ``mean_T_mixture``: means over the finite values
       present, ``None`` (an empty CSV cell) when there are none.
+    - ``per_garnet`` (not a CSV column): ``{"mean_T" | "std_A" | "mean_seconds": {garnet:
+      value}}``, the per-Garnet values behind the paired intervals of :func:`check_claims`.
     """
     groups: dict[tuple[int, str, int], dict[tuple[int, int], dict[str, Any]]] = {}
     for i, rec in enumerate(records):
@@ -418,12 +420,13 @@ def _paired(a: dict[int, float] | None, b: dict[int, float] | None) -> dict[str,
     return {"diff": float(d.mean()), "low": float(low), "high": float(high), "n": len(shared)}
 
 
-def _margin(pair: dict[str, Any] | None, label: str) -> tuple[str | None, str]:
-    """``clear`` when the paired interval of ``label`` (a difference) excludes 0, ``within
-    noise`` when it contains it; and the text that reports it."""
+def _margin(pair: dict[str, Any] | None, label: str, sign: int) -> tuple[str | None, str]:
+    """``clear`` when the paired interval of ``label`` (a difference) lies on the side the
+    verdict says (``sign`` -1: below 0, +1: above 0), ``within noise`` otherwise (it contains
+    0, or the shared Garnets point the other way); and the text that reports it."""
     if pair is None:
         return None, ""
-    clear = pair["low"] > 0 or pair["high"] < 0
+    clear = pair["high"] < 0 if sign < 0 else pair["low"] > 0
     return ("clear" if clear else "within noise"), (
         f"; {label}: {pair['diff']:.3g}, paired 95% CI [{pair['low']:.3g}, {pair['high']:.3g}] "
         f"over {pair['n']} Garnets"
@@ -481,9 +484,10 @@ def _below(
     at_h: int | None = None,
 ) -> Part:
     """Every algorithm of ``low`` strictly below every one of ``high`` (max < min), ``stat``
-    averaged over the H_E values they share (or at ``at_h`` only). The decisive pair (the
-    highest of ``low`` against the lowest of ``high``) gets a paired Garnet-bootstrap interval
-    of its difference: the margin is ``clear`` when it excludes 0."""
+    averaged over the H_E values they share (or at ``at_h`` only). Margin: when it holds, every
+    (low, high) pair's paired Garnet-bootstrap interval of the difference, and the least clear
+    one (the highest upper end) is reported; when it fails, the pair that fails it (the highest
+    of ``low`` against the lowest of ``high``)."""
     algos = [*low, *high]
     hs, missing = rs.common_h(figure, algos, stat)
     if not missing and at_h is not None:
@@ -495,8 +499,16 @@ def _below(
     lo, hi = {a: vals[a] for a in low}, {a: vals[a] for a in high}
     top, bottom = max(lo, key=lo.__getitem__), min(hi, key=hi.__getitem__)
     holds = lo[top] < hi[bottom]
-    pair = _paired(rs.per_garnet(figure, top, hs, stat), rs.per_garnet(figure, bottom, hs, stat))
-    margin, text = _margin(pair, f"{top} - {bottom}")
+    if not holds:  # the failing pair decides
+        pairs = [(top, bottom)]
+    else:  # every pair must be below: the least clear one decides
+        pairs = [(a, b) for a in low for b in high]
+    tests = [
+        (a, b, _paired(rs.per_garnet(figure, a, hs, stat), rs.per_garnet(figure, b, hs, stat)))
+        for a, b in pairs
+    ]
+    a, b, pair = max(tests, key=lambda t: -math.inf if t[2] is None else t[2]["high"])
+    margin, text = _margin(pair, f"{a} - {b}", -1 if holds else 1)
     where = f"H_E {at_h}" if at_h is not None else _hs(hs)
     return _part(
         name,
@@ -547,7 +559,8 @@ def _across(
         pair = _paired(
             rs.per_garnet(fig_b, algo, hs, "mean_T"), rs.per_garnet(fig_a, algo, hs, "mean_T")
         )
-        margin, text = _margin(pair, f"fig {fig_b} - fig {fig_a}")
+        # the tests of direction here claim fig b above fig a
+        margin, text = _margin(pair, f"fig {fig_b} - fig {fig_a}", 1 if test(t_a, t_b) else -1)
     return _part(
         name,
         bool(test(t_a, t_b)),
@@ -729,7 +742,7 @@ def _claim4(rs: _Rows) -> list[Part]:
         best = min(IRL_ALL, key=vals.__getitem__)
         il = min(("Classif", "RCAL"), key=vals.__getitem__)
         pair = _paired(rs.per_garnet(10, best, hs, "mean_T"), rs.per_garnet(10, il, hs, "mean_T"))
-        margin, text = _margin(pair, f"{best} - {il}")
+        margin, text = _margin(pair, f"{best} - {il}", 1 if not beats else -1)
         first = _part(
             name,
             not beats,
@@ -854,15 +867,17 @@ def check_claims(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
       Proj, MWAL, MMP), mean_seconds averaged over H_E; not tested when no figure is present.
 
     Noise: a part that compares means in one direction (1.1, 1.3, 1.5, 1.6, 1.8, 1.10, 2.1-2.4,
-    3.1, 4.1, 4.2, claim 5) also gets the paired difference of its decisive pair (the highest of the
-    lower group against the lowest of the upper one; for 2.2-2.3 the algorithm in fig 8 against
-    itself in fig 7) per Garnet, over the Garnets both hold, with a 95% percentile bootstrap
-    interval over Garnets; its ``margin`` is "clear" when the interval excludes 0 and "within
-    noise" when it does not. The verdict is computed from the means as below; the parts within
-    noise are listed after it ("; within noise: 2.1, 2.2"). Rows without per-Garnet values (read
-    back from a CSV) get no margin. For 4.1 the decisive pair is the best IRL algorithm against
-    the better of Classif and RCAL. The tolerance parts (1.2, 1.4, 1.7, 1.9, 2.5, 3.2) have
-    none.
+    3.1, 4.1, 4.2, claim 5) also gets paired differences per Garnet, over the Garnets both
+    sides hold, with a 95% percentile bootstrap interval over Garnets (a fixed seed): for a
+    group comparison that holds, every (lower, upper) pair, the least clear reported; when it
+    fails, the failing pair (the highest of the lower group against the lowest of the upper);
+    for 2.2-2.3 the algorithm in fig 8 against itself in fig 7. Its ``margin`` is "clear" when
+    the interval lies on the side of the verdict and "within noise" when it does not (it
+    contains 0, or the shared Garnets point the other way). The verdict is computed from the
+    means as below; the parts within noise are listed after it ("; within noise: 2.1, 2.2").
+    Rows without per-Garnet values (read back from a CSV) get no margin. For 4.1 the decisive
+    pair is the best IRL algorithm against the better of Classif and RCAL. The tolerance parts
+    (1.2, 1.4, 1.7, 1.9, 2.5, 3.2) have none.
 
     A part whose figure, algorithms or H_E values are absent is untested, listing what is
     missing. Verdict of a claim with n parts, k of which hold: "supported" iff k = n;
