@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 import torch
@@ -24,6 +26,20 @@ def random_mdp(
     probs = rng.dirichlet(np.ones(branching), size=shape)
     reward = rng.normal(size=shape)
     return TabularMDP(next_states, probs, reward, gamma)
+
+
+def small_problem(seed: int = 0) -> tuple[Any, TabularMDP, Any]:
+    """A d=2 Garnet's ``(Batch, mdp, garnet)``: 5 expert trajectories of 10 steps, and with them
+    50 uniform ones of 5 steps as the transitions D_R."""
+    from envs import make_garnet
+    from lfd_torch.data import sample_mdp, uniform_policy
+    from trainers import Batch
+
+    g = make_garnet(2, seed=seed)
+    rng = np.random.default_rng(seed)
+    d_e = sample_mdp(g.mdp, g.expert_policy, n_trajectories=5, horizon=10, rng=rng)
+    d_ne = sample_mdp(g.mdp, uniform_policy(100, 5), n_trajectories=50, horizon=5, rng=rng)
+    return Batch(d_e, d_e + d_ne, 5, g.gamma, 100), g.mdp, g
 
 
 @pytest.fixture

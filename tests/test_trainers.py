@@ -8,12 +8,13 @@ import torch
 from torch import Tensor, nn
 
 from envs import make_garnet
-from lfd_torch.data import Transitions, sample_mdp, uniform_policy
+from lfd_torch.data import Transitions
 from lfd_torch.evaluation import normalized_error
 from lfd_torch.features import CoordinateFeatures, TabularFeatures
 from lfd_torch.losses import exact_bellman_l1, large_margin
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import LinearScore, MLPScore
+from tests.conftest import small_problem
 from trainers import (
     Batch,
     ClassifTrainer,
@@ -35,14 +36,6 @@ def full_coverage(seed: int = 0) -> tuple[Batch, TabularMDP, object]:
         states=s, actions=a, next_states=nxt, trajectory_ids=s, steps=np.zeros_like(s)
     )
     return Batch(d, d, g.n_actions, g.gamma, g.n_states), g.mdp, g
-
-
-def small_problem(seed: int = 0) -> tuple[Batch, TabularMDP, object]:
-    g = make_garnet(2, seed=seed)
-    rng = np.random.default_rng(seed)
-    d_e = sample_mdp(g.mdp, g.expert_policy, n_trajectories=5, horizon=10, rng=rng)
-    d_ne = sample_mdp(g.mdp, uniform_policy(100, 5), n_trajectories=50, horizon=5, rng=rng)
-    return Batch(d_e, d_e + d_ne, 5, g.gamma, 100), g.mdp, g
 
 
 @pytest.mark.parametrize("optimizer", ["subgradient", "adam"])

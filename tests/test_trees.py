@@ -15,12 +15,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.tree import DecisionTreeClassifier, DecisionTreeRegressor
 
-from envs import make_garnet
-from lfd_torch.data import sample_mdp, uniform_policy
 from lfd_torch.features import CoordinateFeatures
 from lfd_torch.scores import BoostedScore
 from lfd_torch.trees import TensorTree
-from trainers import Batch, BoostedRCALTrainer, TreeScore, TreeTrainer
+from tests.conftest import small_problem
+from trainers import BoostedRCALTrainer, TreeScore, TreeTrainer
 
 
 def bits(x: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -134,14 +133,6 @@ def test_predictor_checks_the_input_width() -> None:
 
 
 # --------------------------------------------------------------------------- score functions
-
-
-def small_problem(seed: int = 0) -> tuple[Batch, Any, Any]:
-    g = make_garnet(2, seed=seed)
-    rng = np.random.default_rng(seed)
-    d_e = sample_mdp(g.mdp, g.expert_policy, n_trajectories=5, horizon=10, rng=rng)
-    d_ne = sample_mdp(g.mdp, uniform_policy(100, 5), n_trajectories=50, horizon=5, rng=rng)
-    return Batch(d_e, d_e + d_ne, 5, g.gamma, 100), g.mdp, g
 
 
 def fit_boosted(known: bool = True, steps: int = 8) -> tuple[BoostedScore, Any]:
