@@ -242,18 +242,18 @@ def summarize(records: Sequence[dict[str, Any]], *, seed: int = 0) -> list[dict[
             "ci_low": None,
             "ci_high": None,
         }
+        # (mean, std) of each Garnet: std_A averages the stds; check_claims pairs them (and the
+        # means) Garnet by Garnet
+        stats = {p: per_garnet_stats(np.asarray(v)[None, :]) for p, v in per_garnet.items()}
         if per_garnet:
-            stats = [per_garnet_stats(np.asarray(v)[None, :]) for v in per_garnet.values()]
             sums = np.array([sum(v) for v in per_garnet.values()])
             counts = np.array([len(v) for v in per_garnet.values()], dtype=np.float64)
             row["mean_T"] = float(sums.sum() / counts.sum())
-            row["std_A"] = float(np.mean([s for _, s in stats]))
+            row["std_A"] = float(np.mean([s for _, s in stats.values()]))
             row["ci_low"], row["ci_high"] = _bootstrap_ci(sums, counts, np.random.default_rng(seed))
-        # per-Garnet values of each statistic, for the paired comparisons of check_claims (not a
-        # CSV column)
-        row["per_garnet"] = {
-            "mean_T": {p: float(np.mean(v)) for p, v in per_garnet.items()},
-            "std_A": {p: float(np.std(v)) for p, v in per_garnet.items()},  # ddof=0, as above
+        row["per_garnet"] = {  # not a CSV column
+            "mean_T": {p: m for p, (m, _) in stats.items()},
+            "std_A": {p: s for p, (_, s) in stats.items()},
             "mean_seconds": {p: float(np.mean(v)) for p, v in seconds.items()},
         }
         row["mean_seconds"] = _mean(r.get("seconds") for r in recs)
