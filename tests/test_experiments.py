@@ -256,3 +256,29 @@ def test_check_records_script_recomputes_units(tmp_path: Path) -> None:
     assert bad.returncode == 1 and "1 differences" in bad.stdout
     gone = subprocess.run([*script, "--unit", "7,9,0"], cwd=root, capture_output=True, text=True)
     assert gone.returncode == 2
+
+
+def test_report_only_counts_the_records_it_reports(tmp_path: Path, capsys) -> None:
+    """``--report-only`` reads the records once: the count it prints is the report's (a running
+    sweep may append while it works), and an empty file is an error, not an empty report."""
+    (tmp_path / "results.jsonl").write_text("")
+    assert main(["--preset", "quick", "--report-only", "--out", str(tmp_path)]) == 2
+    assert "no records" in capsys.readouterr().err
+    recs = [
+        {
+            "figure": 7,
+            "algo": a,
+            "H_E": 5,
+            "garnet": p,
+            "dataset": q,
+            "T": 0.1 * (p + q + 1),
+            "seconds": 1.0,
+        }
+        for a in ("Classif", "SCIRL")
+        for p in range(2)
+        for q in range(3)
+    ]
+    (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs))
+    assert main(["--preset", "quick", "--report-only", "--out", str(tmp_path)]) == 0
+    assert f"report of {len(recs)} records" in capsys.readouterr().out
+    assert "fig 7: 2 Garnets x 3 data sets (12 runs)" in (tmp_path / "claims.md").read_text()

@@ -89,16 +89,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     out = Path(args.out or f"runs/bridging-{args.preset}")
     if args.report_only:
-        from lfd_torch.experiments.aggregate import write_all
+        from lfd_torch.experiments.aggregate import load_records, write_report
         from lfd_torch.experiments.runner import RESULTS
 
         path = out / RESULTS
-        if not path.exists() or not path.read_text().strip():
+        # read once: a running sweep keeps appending, and the count must be the report's
+        records = load_records(path) if path.exists() else []
+        if not records:
             print(f"error: no records in {path}: run the sweep first", file=sys.stderr)
             return 2
-        write_all(path, out)
-        n_records = sum(1 for line in path.open() if line.strip())
-        print(f"report of {n_records} records in {path}")
+        write_report(records, out)
+        print(f"report of {len(records)} records in {path}")
         return 0
     start = time.perf_counter()
     try:

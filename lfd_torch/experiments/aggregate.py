@@ -41,6 +41,7 @@ __all__ = [
     "check_claims",
     "write_claims_md",
     "write_all",
+    "write_report",
 ]
 
 PathLike = str | os.PathLike[str]
@@ -958,12 +959,19 @@ def write_claims_md(
 
 
 def write_all(records_path: PathLike, out_dir: PathLike, *, seed: int = 0) -> dict[str, Path]:
-    """Load ``records_path``, write ``summary.csv``, ``fig{N}.png`` for every figure present,
-    ``claims.md`` and the ``tensorboard/`` runs into ``out_dir`` (created if needed). Returns
-    their paths: keys ``summary``, ``claims``, ``fig{N}`` and ``tensorboard``."""
+    """Load ``records_path`` and :func:`write_report` its records into ``out_dir``."""
+    return write_report(load_records(records_path), out_dir, seed=seed)
+
+
+def write_report(
+    records: Sequence[dict[str, Any]], out_dir: PathLike, *, seed: int = 0
+) -> dict[str, Path]:
+    """Write ``summary.csv``, ``fig{N}.png`` for every figure present, ``claims.md`` and the
+    ``tensorboard/`` runs of ``records`` into ``out_dir`` (created if needed). Returns their
+    paths: keys ``summary``, ``claims``, ``fig{N}`` and ``tensorboard``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows = summarize(load_records(records_path), seed=seed)
+    rows = summarize(records, seed=seed)
     paths = {"summary": write_summary_csv(rows, out / "summary.csv")}
     for f in sorted({r["figure"] for r in rows if r.get("mean_T") is not None}):
         paths[f"fig{f}"] = plot_figure(rows, f, out / f"fig{f}.png")
