@@ -282,3 +282,53 @@ def test_report_only_counts_the_records_it_reports(tmp_path: Path, capsys) -> No
     assert main(["--preset", "quick", "--report-only", "--out", str(tmp_path)]) == 0
     assert f"report of {len(recs)} records" in capsys.readouterr().out
     assert "fig 7: 2 Garnets x 3 data sets (12 runs)" in (tmp_path / "claims.md").read_text()
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_log_progress_lines_and_eta_hand_computed() -> None:
+    import io
+
+    from lfd_torch.experiments.runner import LogProgress
+
+    clock, out = _Clock(), io.StringIO()
+    bar = LogProgress(5000, 335, interval=60.0, stream=out, clock=clock)
+    for _ in range(17):  # 17 units in 59.5 s: under the interval, nothing written
+        clock.t += 3.5
+        bar.update()
+    assert out.getvalue() == ""
+    clock.t += 150.5  # the 18th unit at 210 s: 11.666... s a unit, 4647 left -> 54,215 s
+    bar.update()
+    assert out.getvalue() == (
+        "units 353/5000 (7.1%) | 18 this run in 0:03:30, 11.7 s a unit | ETA 15:03:35\n"
+    )
+    bar.close()  # the closing line repeats the state
+    assert out.getvalue().splitlines()[-1].startswith("units 353/5000")
+
+
+def test_log_progress_quiet_when_nothing_ran_and_refuses_bad_interval() -> None:
+    import io
+
+    from lfd_torch.experiments.runner import LogProgress
+
+    out = io.StringIO()
+    LogProgress(10, 10, stream=out).close()  # a resumed sweep with nothing left to do
+    assert out.getvalue() == ""
+    with pytest.raises(ValueError, match="interval must be > 0"):
+        LogProgress(10, 0, interval=0)
+
+
+def test_a_sweep_logging_to_a_file_writes_plain_progress_lines(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    sweep = Sweep(**{**TINY.to_json(), "algorithms": ("Classif",), "n_garnets": 1})
+    run_sweep(sweep, tmp_path, workers=1)  # progress=None; pytest's stderr is not a terminal
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    assert err.splitlines()[-1].startswith("units 2/2 (100.0%) | 2 this run in ")

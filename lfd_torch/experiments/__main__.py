@@ -51,7 +51,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", default="local", choices=("local", "ray"))
     p.add_argument("--address", default=None, help="Ray cluster address (with --backend ray)")
     p.add_argument("--force", action="store_true", help="discard results of a different sweep")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress (default: a bar on a terminal, a plain line a minute into a log file)",
+    )
     p.add_argument("--no-report", action="store_true", help="skip summary, figures and claims")
     p.add_argument(
         "--report-only",

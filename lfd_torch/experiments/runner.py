@@ -27,7 +27,15 @@ import numpy as np
 from lfd_torch.atomic import atomic_write_text
 from lfd_torch.experiments.figures import FIGURES, Sweep, algorithm_overrides
 
-__all__ = ["Unit", "units_of", "run_unit", "ResultStore", "run_sweep", "SweepMismatch"]
+__all__ = [
+    "Unit",
+    "units_of",
+    "run_unit",
+    "ResultStore",
+    "run_sweep",
+    "SweepMismatch",
+    "LogProgress",
+]
 
 RESULTS = "results.jsonl"
 SWEEP_FILE = "sweep.json"
@@ -280,6 +288,60 @@ def _progress(total: int, initial: int, enabled: bool) -> Any:
     )
 
 
+def _clock(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+class LogProgress:
+    """Progress as plain lines, for a sweep whose stderr is a log file (``nohup``, a cluster
+    job), where a tqdm bar would be one endless line of carriage returns.
+
+    A line at most every ``interval`` seconds and one at the end, e.g.
+    ``units 353/5000 (7.1%) | 18 this run in 0:03:30, 11.7 s a unit | ETA 15:03:35``: the
+    rate counts only the units of this run (a resumed sweep's skipped units cost nothing).
+    """
+
+    def __init__(
+        self,
+        total: int,
+        initial: int,
+        *,
+        interval: float = 60.0,
+        stream: Any = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if interval <= 0:
+            raise ValueError(f"interval must be > 0 seconds, got {interval}")
+        self.total, self.n, self.initial = total, initial, initial
+        self.interval, self.clock = interval, clock
+        self.stream = stream if stream is not None else sys.stderr
+        self.start = self.last = clock()
+
+    def line(self) -> str:
+        done = self.n - self.initial
+        elapsed = self.clock() - self.start
+        text = f"units {self.n}/{self.total} ({100.0 * self.n / max(self.total, 1):.1f}%)"
+        if done > 0:
+            per = elapsed / done
+            text += f" | {done} this run in {_clock(elapsed)}, {per:.1f} s a unit"
+            text += f" | ETA {_clock(per * (self.total - self.n))}"
+        return text
+
+    def _emit(self) -> None:
+        print(self.line(), file=self.stream, flush=True)
+        self.last = self.clock()
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        if self.clock() - self.last >= self.interval:
+            self._emit()
+
+    def close(self) -> None:
+        if self.n > self.initial:
+            self._emit()
+
+
 def run_sweep(
     sweep: Sweep,
     out: Path,
@@ -291,12 +353,19 @@ def run_sweep(
     progress: bool | None = None,
     on_unit: Callable[[Unit], None] | None = None,
 ) -> ResultStore:
-    """Run every unit of ``sweep`` not yet in ``out/results.jsonl``."""
+    """Run every unit of ``sweep`` not yet in ``out/results.jsonl``.
+
+    ``progress``: None (default) shows a tqdm bar when stderr is a terminal and
+    :class:`LogProgress` lines otherwise; True always the bar, False nothing.
+    """
     sweep.validate()
     store = ResultStore(out, sweep, force=force)
     todo = [u for u in units_of(sweep) if u.key not in store.done]
-    show = sys.stderr.isatty() if progress is None else progress
-    bar = _progress(len(units_of(sweep)), len(store.done), show)
+    total = len(units_of(sweep))
+    if progress is None and not sys.stderr.isatty():
+        bar: Any = LogProgress(total, len(store.done))  # a log file: plain lines, no bar
+    else:
+        bar = _progress(total, len(store.done), bool(progress) or progress is None)
     workers = workers or os.cpu_count() or 1
     start = time.perf_counter()
     try:
