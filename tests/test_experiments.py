@@ -332,3 +332,41 @@ def test_a_sweep_logging_to_a_file_writes_plain_progress_lines(
     err = capsys.readouterr().err
     assert "\r" not in err
     assert err.splitlines()[-1].startswith("units 2/2 (100.0%) | 2 this run in ")
+
+
+def test_the_paper_preset_keeps_the_hash_of_the_committed_paper_run() -> None:
+    """A change to ``Sweep`` that moved this hash would make the committed records unresumable."""
+    from lfd_torch.experiments import PRESETS
+
+    meta = json.loads((Path(__file__).parents[1] / "docs/figures/paper/sweep.json").read_text())
+    paper = Sweep(**PRESETS["paper"])
+    assert paper.to_json() == meta["sweep"]
+    assert paper.config_hash() == meta["hash"]
+    from lfd_torch.experiments.__main__ import build_parser, sweep_from_args
+
+    assert sweep_from_args(build_parser().parse_args(["--preset", "paper"])) == paper
+    flagged = sweep_from_args(build_parser().parse_args(["--preset", "paper", "--shared-data"]))
+    assert flagged.shared_data and flagged.config_hash() != meta["hash"]
+
+
+def test_shared_data_gives_the_figures_of_one_d_the_same_data_sets(tmp_path: Path) -> None:
+    base = {
+        **TINY.to_json(),
+        "figures": (7, 8),
+        "algorithms": ("Classif", "Tree"),
+        "n_garnets": 1,
+        "n_datasets": 1,
+    }
+    shared = Sweep(**{**base, "shared_data": True})
+    assert shared.config_hash() != Sweep(**base).config_hash()
+    for sweep, out in ((shared, tmp_path / "shared"), (Sweep(**base), tmp_path / "own")):
+        rows = records(run_sweep(sweep, out, workers=1, progress=False).path)
+        by_fig = {
+            f: [(r["algo"], r["seed"], r["T"]) for r in rows if r["figure"] == f] for f in (7, 8)
+        }
+        # Classif and Tree do not use the model, the only difference between figures 7 and 8:
+        # on the same data they give the same policy, on their own data another one
+        if sweep.shared_data:
+            assert by_fig[7] == by_fig[8]
+        else:
+            assert all(a[1] != b[1] and a[2] != b[2] for a, b in zip(*by_fig.values(), strict=True))

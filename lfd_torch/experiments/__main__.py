@@ -46,6 +46,13 @@ def build_parser() -> argparse.ArgumentParser:
     ):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
     p.add_argument("--gamma", type=float, default=None)
+    p.add_argument(
+        "--shared-data",
+        action="store_true",
+        default=None,
+        help="figures of the same d draw the same data sets on a Garnet (default: each "
+        "figure its own, as the committed paper run)",
+    )
     p.add_argument("--out", default=None, help="results directory (default runs/bridging-PRESET)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: the cores)")
     p.add_argument("--backend", default="local", choices=("local", "ray"))

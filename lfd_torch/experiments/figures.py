@@ -89,9 +89,18 @@ class Sweep:
     solver_iterations: int = 10  # MDP solves of Proj, MWAL, MMP
     seed: int = 0
     extra: dict[str, Any] = field(default_factory=dict)
+    # figures of the same d draw the same (D_E, D_NE) on a Garnet (SPEC is silent; off: each
+    # figure draws its own, as the committed paper run did)
+    shared_data: bool = False
 
     def to_json(self) -> dict[str, Any]:
-        return json.loads(json.dumps(dataclasses.asdict(self)))
+        out = json.loads(json.dumps(dataclasses.asdict(self)))
+        # fields added after the paper run are left out at their default, so that a sweep
+        # that does not use them keeps its hash (and its records stay resumable)
+        for name in _LATER_FIELDS:
+            if out[name] == _DEFAULTS[name]:
+                del out[name]
+        return out
 
     def config_hash(self) -> str:
         blob = json.dumps(self.to_json(), sort_keys=True).encode()
@@ -108,6 +117,10 @@ class Sweep:
         if not self.h_grid or min(self.h_grid) < 2:
             raise ValueError("every H_E must be >= 2 (LSTD-mu pairs consecutive expert steps)")
         return self
+
+
+_LATER_FIELDS = ("shared_data",)
+_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Sweep) if f.name in _LATER_FIELDS}
 
 
 PRESETS: dict[str, dict[str, Any]] = {

@@ -70,8 +70,14 @@ def units_of(sweep: Sweep) -> list[Unit]:
 
 
 def data_seed(sweep: Sweep, unit: Unit, h_e: int) -> int:
-    """A stable seed per (figure, Garnet, data set, H_E): the same data whatever runs it."""
-    blob = f"{sweep.seed}/{unit.figure}/{unit.garnet}/{unit.dataset}/{h_e}".encode()
+    """A stable seed per (figure, Garnet, data set, H_E): the same data whatever runs it.
+
+    With ``sweep.shared_data`` the figure is replaced by its Garnet size d, so the figures of
+    one d (7-10) draw the same data sets on a Garnet and differ only in what the learners are
+    told (model, basis): paired comparisons across settings without the sampling noise.
+    """
+    where = f"d{FIGURES[unit.figure].d}" if sweep.shared_data else str(unit.figure)
+    blob = f"{sweep.seed}/{where}/{unit.garnet}/{unit.dataset}/{h_e}".encode()
     return zlib.crc32(blob)
 
 
