@@ -5,9 +5,10 @@ The application layer: the only place (with :mod:`lfd_torch.experiments`) that w
 a d=2 Garnet from 5 expert trajectories and 200 random ones, and prints ``T``.
 
 A run directory holds ``config.json`` (the resolved config), ``metrics.json``, ``policy.npy``
-``[S, A]``, ``mdp.npz`` (when the env has a model), ``score.pt`` (a state dict; load it with
-``torch.load(..., weights_only=True)``), ``reward.npy`` (IRL algorithms) and the TensorBoard
-events. It is written in a temporary directory and renamed into place when complete.
+``[S, A]``, ``mdp.npz`` (Garnet runs), ``score.pt`` (learners with a score function, not Proj,
+MWAL or MMP: a state dict; load it with ``torch.load(..., weights_only=True)``), ``reward.npy``
+(IRL algorithms) and the TensorBoard events. It is written in a temporary directory and renamed
+into place when complete.
 """
 
 from __future__ import annotations

@@ -52,8 +52,9 @@ class Unit:
         return (self.figure, self.garnet, self.dataset)
 
 
-# the order figures run in: cheapest first (measured per unit on 2 cores: 7 and 9 about 4-5 s,
-# 8 and 10 about 6-8 s, 6 (d=3) about 30 s), so an interrupted long sweep holds whole figures
+# the order figures run in: the d=2 figures first, the model-free ones (8, 10) after the others,
+# figure 6 (d=3) last; learner seconds per unit in the paper run: 7 5.9 s, 9 4.5 s, 8 6.7 s,
+# 10 8.4 s, 6 about 20 s. An interrupted long sweep holds whole figures
 RUN_ORDER = (7, 9, 8, 10, 6)
 
 
