@@ -10,6 +10,7 @@ from envs import make_garnet
 from lfd_torch.data import Transitions, sample_mdp, uniform_policy
 from lfd_torch.evaluation import normalized_error, normalized_error_of_reward
 from lfd_torch.features import CoordinateFeatures, RBFFeatures, TabularFeatures
+from lfd_torch.losses import exact_bellman_l1
 from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.scores import LinearScore
 from lfd_torch.setpolicy import in_c, support
@@ -171,6 +172,16 @@ def test_boosted_rcal_lowers_its_criterion() -> None:
     trainer = BoostedRCALTrainer(features=CoordinateFeatures(g.coords), steps=60, log_every=1)
     result = trainer.fit(batch, mdp=g.mdp)
     assert result.metrics["train_accuracy"] == 1.0
-    # the boosted criterion with lam = 0.1 beats the zero score function (criterion 1.0)
+    # the second method: the same boosting with lam = 0 stops after the Classif phase, the
+    # point the constrained phase starts from; that phase must lower the lam = 0.1 criterion
+    # and the L1 norm of the implied reward it penalises (the zero score function, criterion
+    # 1.0, is beaten by the Classif phase alone)
+    classif = BoostedRCALTrainer(
+        features=CoordinateFeatures(g.coords), steps=60, lam=0.0, log_every=1
+    ).fit(batch, mdp=g.mdp)
     with torch.no_grad():
-        assert trainer.objective(result.score, batch, g.mdp)[0].item() < 1.0
+        rcal_obj = trainer.objective(result.score, batch, g.mdp)[0].item()
+        classif_obj = trainer.objective(classif.score, batch, g.mdp)[0].item()
+        assert rcal_obj < classif_obj < 1.0
+        table = result.score.table(100)
+        assert exact_bellman_l1(g.mdp, table) < exact_bellman_l1(g.mdp, classif.score.table(100))

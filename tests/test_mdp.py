@@ -118,7 +118,7 @@ def test_solve_matches_dense_numpy_and_has_tiny_residual(rng: np.random.Generato
 def test_evaluation_methods_agree_on_a_large_sparse_mdp(
     rng: np.random.Generator, method: str
 ) -> None:
-    mdp = random_mdp(rng, 600, 3, 4)  # above the dense threshold: auto uses GMRES
+    mdp = random_mdp(rng, 600, 3, 4)  # above the dense threshold; every method, forced
     pi = torch.as_tensor(rng.dirichlet(np.ones(3), size=600))
     v_ref = np.linalg.solve(
         np.eye(600) - 0.9 * np.einsum("sa,sat->st", pi.numpy(), mdp.dense_transitions().numpy()),
@@ -141,6 +141,26 @@ def test_batched_equals_per_mdp_loop(rng: np.random.Generator) -> None:
     stacked = TabularMDP.stack([batch[i] for i in range(5)])
     torch.testing.assert_close(stacked.next_states, batch.next_states)
     torch.testing.assert_close(M.solve(stacked).q, q_b, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize(
+    ("gammas", "route"), [((0.5, 0.8, 0.9), "richardson"), ((0.5, 0.9, 0.99), "gmres")]
+)
+def test_batched_iterative_solves_equal_dense_ones_mdp_by_mdp(
+    rng: np.random.Generator, gammas: tuple[float, ...], route: str
+) -> None:
+    """Above the dense threshold ``auto`` takes an iterative route for the whole batch (GMRES
+    once a discount exceeds 0.95); with per-MDP discounts each MDP must still get its own
+    Q*, checked against a dense LU solve of that MDP alone."""
+    batch = random_mdp(rng, 400, 3, 4, batch=(3,))
+    batch.gamma = torch.tensor(gammas, dtype=torch.float64)
+    assert M.resolve_method(batch) == route
+    q_b, pi_b, _ = M.solve(batch)
+    for i in range(3):
+        q_i, pi_i, _ = M.solve(batch[i], method="dense")
+        assert M.bellman_residual(batch[i], q_b[i]).item() < 1e-9
+        torch.testing.assert_close(q_b[i], q_i, rtol=0, atol=1e-9)
+        torch.testing.assert_close(pi_b[i], pi_i, rtol=0, atol=0)
 
 
 def test_many_rewards_on_one_mdp(rng: np.random.Generator) -> None:

@@ -14,7 +14,9 @@ def test_readme_python_blocks_run() -> None:
     namespace: dict[str, object] = {}
     for block in blocks:
         exec(compile(block, str(README), "exec"), namespace)  # noqa: S102
-    assert 0 <= float(namespace["result"].metrics["seconds"])  # type: ignore[union-attr]
+    # the blocks' own assertions ran (an AssertionError would have failed the exec): the
+    # README's Theorem 2 check is among them
+    assert any("# Theorem 2: Q*_{J*Q} = Q" in block for block in blocks)
 
 
 def test_readme_tensorboard_table_lists_every_tag() -> None:

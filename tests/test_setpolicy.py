@@ -50,11 +50,18 @@ def test_j_star_maps_h_onto_c(seed: int) -> None:
     pi_bar = SP.greedy_set(q)
     assert SP.in_h(q, pi_bar)
     assert SP.in_c(mdp, M.j_star(mdp, q), pi_bar)
-    # and a different set-policy is not reached
-    other = pi_bar.clone()
-    other[0] = ~other[0] if (~other[0]).any() else other[0]
-    if not torch.equal(other, pi_bar):
-        assert not SP.in_c(mdp, M.j_star(mdp, q), other)
+    # and the reward of a score function with other greedy actions does not make pi_bar
+    # optimal (the map is a bijection): at state 0 raise a non-greedy action above the rest,
+    # or, when every action is greedy there, lower one of them
+    q2 = q.clone()
+    if (~pi_bar[0]).any():
+        q2[0, int((~pi_bar[0]).nonzero()[0])] = q[0].max() + 1.0
+    else:
+        q2[0, 0] -= 1.0
+    pi_bar2 = SP.greedy_set(q2)
+    assert not torch.equal(pi_bar2, pi_bar)
+    assert SP.in_c(mdp, M.j_star(mdp, q2), pi_bar2)
+    assert not SP.in_c(mdp, M.j_star(mdp, q2), pi_bar)
 
 
 def test_optimal_set_policy_of_a_state_only_constant_reward_is_everything(
