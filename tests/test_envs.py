@@ -421,3 +421,49 @@ def test_env_errors_say_how_to_fix(garnet: Garnet) -> None:
         env.step(7)
     with pytest.raises(ValueError, match="options"):
         env.reset(options={"state": 100})
+
+
+def _docstring_garnet(n_dims: int, side: int, n_actions: int, branching: int, seed: int):
+    """``make_garnet``'s documented recipe, redone with loops: dense P[s, a, s'] and R."""
+    s_n = side**n_dims
+    coords = np.array(np.unravel_index(np.arange(s_n), (side,) * n_dims)).T
+    rng = np.random.default_rng(seed)
+    z = rng.standard_normal((s_n, n_actions, branching, n_dims))
+    u = rng.random((s_n, n_actions, branching - 1))
+    reward_states = rng.choice(s_n, size=round(0.1 * s_n), replace=False)
+    p = np.zeros((s_n, n_actions, s_n))
+    for s in range(s_n):
+        for a in range(n_actions):
+            cuts = [0.0, *sorted(u[s, a]), 1.0]
+            for b in range(branching):
+                point = [min(max(round(c), 0), side - 1) for c in coords[s] + z[s, a, b]]
+                p[s, a, np.ravel_multi_index(tuple(point), (side,) * n_dims)] += (
+                    cuts[b + 1] - cuts[b]
+                )
+    r = np.zeros((s_n, n_actions))
+    r[reward_states] = 1.0
+    return p, r
+
+
+@pytest.mark.parametrize(("n_dims", "side", "n_actions", "branching"), [(1, 4, 2, 3), (2, 3, 3, 4)])
+def test_the_garnet_follows_its_documented_recipe(
+    n_dims: int, side: int, n_actions: int, branching: int
+) -> None:
+    for seed in range(3):
+        g = make_garnet(n_dims, side=side, n_actions=n_actions, branching=branching, seed=seed)
+        p, r = _docstring_garnet(n_dims, side, n_actions, branching, seed)
+        np.testing.assert_allclose(g.mdp.dense_transitions().numpy(), p, rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(g.mdp.reward.numpy(), r)
+        # the expert: optimal for (P, R_E) by dense value iteration, ties to the lowest action
+        q = np.zeros_like(r)
+        for _ in range(600):
+            q = r + 0.9 * p @ q.max(1)
+        np.testing.assert_allclose(g.expert_q.numpy(), q, rtol=0, atol=1e-10)
+        first_best = (q >= q.max(1, keepdims=True) - 1e-8).argmax(1)
+        np.testing.assert_array_equal(g.expert_actions.numpy(), first_best)
+
+
+def test_a_garnet_without_reward_has_the_expert_take_action_zero() -> None:
+    g = make_garnet(2, reward_fraction=0.0, seed=4)  # Q* = 0: every action ties everywhere
+    assert float(g.mdp.reward.abs().max()) == 0.0
+    assert bool((g.expert_actions == 0).all())
