@@ -370,3 +370,69 @@ def test_shared_data_gives_the_figures_of_one_d_the_same_data_sets(tmp_path: Pat
             assert by_fig[7] == by_fig[8]
         else:
             assert all(a[1] != b[1] and a[2] != b[2] for a, b in zip(*by_fig.values(), strict=True))
+
+
+# SPEC section 8, typed out: figure -> (dynamics known, basis); Tree always on coordinates
+SPEC_SETTINGS = {7: (True, "TabularFeatures"), 8: (False, "TabularFeatures")}
+SPEC_SETTINGS |= {9: (True, "RBFFeatures"), 10: (False, "RBFFeatures")}
+
+
+@pytest.mark.parametrize("figure", sorted(SPEC_SETTINGS))
+def test_each_figure_gives_its_learners_the_specs_setting(
+    figure: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Spy on the learners a unit builds: the model reaches them only in the known-dynamics
+    settings, the basis is the setting's (the coordinates for Tree), CSI's head is J* with the
+    model and a regression tree without it, RCAL is boosted and RCAL-linear is not."""
+    import lfd_torch.train as train
+    from lfd_torch.experiments.figures import FIGURES
+    from lfd_torch.experiments.runner import Unit, run_unit
+
+    assert (FIGURES[6].d, FIGURES[6].known_dynamics, FIGURES[6].basis) == (3, True, "tabular")
+    seen: list[dict] = []
+    make_trainer, make_features, tree_input = (
+        train.make_trainer,
+        train.make_features,
+        train._tree_input,
+    )
+
+    def features_spy(*args, **kwargs):
+        out = make_features(*args, **kwargs)
+        seen[-1]["features"].add(type(out).__name__)
+        return out
+
+    def tree_input_spy(*args, **kwargs):
+        out = tree_input(*args, **kwargs)
+        seen[-1]["features"].add(type(out).__name__)
+        return out
+
+    def trainer_spy(cfg, problem, logger, step1=None):
+        seen.append({"cfg": cfg, "features": set()})
+        trainer = make_trainer(cfg, problem, logger, step1=step1)
+        fit, row = trainer.fit, seen[-1]
+
+        def fit_spy(batch, mdp=None, **kwargs):
+            row["model"] = mdp is not None
+            return fit(batch, mdp=mdp, **kwargs)
+
+        trainer.fit = fit_spy
+        return trainer
+
+    monkeypatch.setattr(train, "make_trainer", trainer_spy)
+    monkeypatch.setattr(train, "make_features", features_spy)
+    monkeypatch.setattr(train, "_tree_input", tree_input_spy)
+    sweep = Sweep(figures=(figure,), h_grid=(5,), n_garnets=1, n_datasets=1, steps=5)
+    sweep = Sweep(**{**sweep.to_json(), "boost_steps": 3, "solver_iterations": 2})
+    records = run_unit(sweep, Unit(figure, 0, 0), sweep.config_hash())
+    known, basis = SPEC_SETTINGS[figure]
+    assert [r["algo"] for r in records] == list(sweep.algorithms)
+    by_algo = dict(zip(sweep.algorithms, seen, strict=True))
+    for name, row in by_algo.items():
+        cfg = row["cfg"]
+        assert row["model"] is known, name
+        if name == "Tree":
+            assert row["features"] == {"CoordinateFeatures"}, name
+        elif name not in ("RCAL", "CSI"):  # boosted RCAL's trees split on coordinates
+            assert basis in row["features"], (name, row["features"])
+        assert (cfg.score == "boosted") is (name in ("RCAL", "CSI")), name
+    assert by_algo["CSI"]["cfg"].csi_head == ("exact" if known else "tree")
