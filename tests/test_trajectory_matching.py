@@ -12,6 +12,14 @@ Proj   1.061 -> 0.178         0.168       0.000
 MWAL   1.655 -> 0.272         0.229       0.065
 MMP    2.176 -> 0.550         0.052       0.019
 =====  =====================  ==========  ==========
+
+These numbers are documentation, not assertions: the tests check the runs against truths computed
+apart from the trainers, by dense linear algebra on the model (:func:`occupancy`,
+:func:`q_of_policy`). The key one, for state-only tabular features and R_E = w_E^T psi (w_E the
+indicator of the reward states): mu^pi(rho) is the rho-discounted state occupancy of pi, so
+E_rho V^pi = w_E . mu^pi and, the expert being optimal (V_E >= V^pi everywhere),
+T(pi) = w_E . (mu_E - mu^pi) / E_rho V_E. For a mixture, linearity gives
+sum_i lambda_i T(pi_i) = w_E . (mu_E - mu_bar) / E_rho V_E <= ||w_E|| ||mu_E - mu_bar|| / E_rho V_E.
 """
 
 from __future__ import annotations
@@ -21,16 +29,20 @@ from functools import cache
 import numpy as np
 import pytest
 import torch
+from torch import Tensor
 
 from envs import make_garnet
 from lfd_torch.data import Transitions, sample_mdp, uniform_policy
 from lfd_torch.evaluation import (
+    expert_value,
     greedy_policy_of_reward,
     normalized_error,
     normalized_error_of_reward,
 )
 from lfd_torch.features import CoordinateFeatures, StateActionFeatures, TabularFeatures
 from lfd_torch.logging import RunLogger
+from lfd_torch.mdp import TabularMDP
+from tests.test_solvers import N_PER_PAIR, exact_count_data
 from trainers.base import Batch, FitResult
 from trainers.mmp import MMPTrainer, expert_loss_table
 from trainers.mwal import MWALTrainer
@@ -42,8 +54,46 @@ from trainers.trajectory_matching import (
 )
 
 ALGOS = {"proj": ProjTrainer, "mwal": MWALTrainer, "mmp": MMPTrainer}
-# T of the output at 10 and 50 iterations, measured (module doc)
-MEASURED = {"proj": (0.168, 0.000), "mwal": (0.229, 0.065), "mmp": (0.052, 0.019)}
+
+
+def dense_kernel(mdp: TabularMDP) -> Tensor:
+    """``P[s, a, s']`` summed by hand from the successor table (numpy, not the library's)."""
+    s, a, b = mdp.next_states.shape
+    p = np.zeros((s, a, s))
+    ii, jj, _ = np.indices((s, a, b))
+    np.add.at(p, (ii, jj, mdp.next_states.numpy()), mdp.probs.numpy())
+    return torch.as_tensor(p)
+
+
+def occupancy(mdp: TabularMDP, policy: Tensor, gamma: float | None = None) -> Tensor:
+    """``(1/S) 1^T (I - gamma P_pi)^{-1}``, ``[S]``: the rho-discounted occupancy of ``policy``,
+    i.e. ``mu^pi(rho)`` for the tabular state features ``xi(s, a) = e_s``."""
+    g = float(mdp.gamma) if gamma is None else gamma
+    p_pi = torch.einsum("sa,sat->st", policy.to(torch.float64), dense_kernel(mdp))
+    n = mdp.n_states
+    return torch.linalg.inv(torch.eye(n, dtype=torch.float64) - g * p_pi).mean(0)
+
+
+def q_of_policy(mdp: TabularMDP, policy: Tensor, reward: Tensor) -> Tensor:
+    """``Q^pi = r + gamma P V^pi`` with ``V^pi = (I - gamma P_pi)^{-1} r_pi``, ``[S, A]``."""
+    p, g, pi = dense_kernel(mdp), float(mdp.gamma), policy.to(torch.float64)
+    p_pi = torch.einsum("sa,sat->st", pi, p)
+    r_pi = (pi * reward).sum(-1)
+    v = torch.linalg.solve(torch.eye(mdp.n_states, dtype=torch.float64) - g * p_pi, r_pi)
+    return reward + g * torch.einsum("sat,t->sa", p, v)
+
+
+def assert_best_response(mdp: TabularMDP, policy: Tensor, reward: Tensor) -> None:
+    """``policy`` is optimal for ``reward`` and uniform over the greedy set of Q* (SPEC 5).
+
+    Policy improvement theorem: pi is optimal iff it plays only greedy actions of its own Q^pi,
+    and then Q^pi = Q*, so the greedy set is read off Q^pi (no call to the library's solver)."""
+    q = q_of_policy(mdp, policy, reward)
+    tol = 1e-9 * (1 + float(q.abs().max()))
+    greedy = q >= q.amax(-1, keepdim=True) - tol
+    assert bool(((policy > 0) <= greedy).all()), "a non-greedy action of its own Q^pi"
+    uniform = greedy.to(torch.float64) / greedy.sum(-1, keepdim=True)
+    torch.testing.assert_close(policy, uniform, atol=1e-12, rtol=0)
 
 
 @cache
@@ -75,19 +125,53 @@ def t_of_output(name: str, g: object, result: FitResult) -> float:
 @pytest.mark.parametrize("name", list(ALGOS))
 def test_known_dynamics_oracle_mu_e_learns(name: str) -> None:
     g, batch = garnet_problem()
-    t_uniform = normalized_error(g.mdp, uniform_policy(100, 5)).item()
+    mdp = g.mdp
+    w_e = mdp.reward[:, 0]  # R_E = w_E^T psi: state-only, 1 on the reward states
+    assert torch.equal(mdp.reward, w_e[:, None].expand(-1, 5)) and float(w_e.sum()) == 10
+    # E_rho V_E and mu_E by dense solves; the expert is optimal: E_rho V_E = E_rho V*
+    mu_e = occupancy(mdp, g.expert_policy)
+    v_e_mean = float(w_e @ mu_e)
+    assert v_e_mean == pytest.approx(float(expert_value(mdp).mean()), rel=1e-12)
+    # T of the uniform policy from its own dense evaluation: E_rho (V_E - V_U) / E_rho V_E
+    t_uniform = float(w_e @ (mu_e - occupancy(mdp, uniform_policy(100, 5)))) / v_e_mean
+    assert normalized_error(mdp, uniform_policy(100, 5)).item() == pytest.approx(
+        t_uniform, abs=1e-12
+    )
     t_out = {}
     for n in (10, 50):
         trainer = oracle(name, g, n_iterations=n)
-        result = trainer.fit(batch, mdp=g.mdp)
-        gaps = trainer.last_run.gaps
+        result = trainer.fit(batch, mdp=mdp)
+        run = trainer.last_run
+        gaps = run.gaps
         assert len(gaps) == n
         assert gaps[-1] < 0.6 * gaps[0] and min(gaps) < 0.6 * gaps[0]
         assert result.metrics["feature_gap"] == gaps[-1]
         assert result.metrics["solver_calls"] == n + (name == "mmp")  # MMP: + its policy
+        torch.testing.assert_close(run.mu_expert, mu_e, atol=1e-12, rtol=0)
+        # every iterate: the library's T (policy evaluation, |.| / mean |V_E|) against
+        # w_E . (mu_E - mu^pi) / E_rho V_E from the trainer's mu^pi
+        t_iterates = normalized_error(mdp, torch.stack(run.policies))
+        by_mu = (w_e @ (mu_e[:, None] - torch.stack(run.mus).T)) / v_e_mean
+        torch.testing.assert_close(t_iterates, by_mu, atol=1e-12, rtol=0)
+        if name != "mmp":
+            # the mixture's T (one iterate per episode, lfd_torch.train's T_mixture) and its
+            # Cauchy-Schwarz bound by the gap of the mixture's mu (Proj: its best iteration's)
+            out = run.outcome
+            lam, policies = out.weights, out.policies
+            mus = torch.stack(trainer.mus[: len(lam)] if name == "proj" else run.mus)
+            t_mixture = float(lam @ normalized_error(mdp, policies))
+            mu_bar = lam @ mus
+            assert t_mixture == pytest.approx(float(w_e @ (mu_e - mu_bar)) / v_e_mean, abs=1e-12)
+            gap = min(gaps) if name == "proj" else gaps[-1]
+            assert float((mu_e - mu_bar).norm()) == pytest.approx(gap, abs=1e-12)
+            assert t_mixture <= float(w_e.norm()) * gap / v_e_mean + 1e-12
+        else:
+            # MMP's output: the greedy policy of its reward, mu^pi by a dense solve
+            t_reward = normalized_error_of_reward(mdp, result.reward).item()
+            mu_out = occupancy(mdp, result.policy)
+            assert t_reward == pytest.approx(float(w_e @ (mu_e - mu_out)) / v_e_mean, abs=1e-12)
         t_out[n] = t_of_output(name, g, result)
-    assert t_out[10] == pytest.approx(MEASURED[name][0], abs=1e-3)
-    assert t_out[50] == pytest.approx(MEASURED[name][1], abs=1e-3)
+    # learning: far better than the random policy, and better with more iterations
     assert t_out[10] < 0.35 * t_uniform
     assert t_out[50] < t_out[10]
 
@@ -113,20 +197,42 @@ def test_proj_mixture_is_the_projection_point() -> None:
     torch.testing.assert_close(result.reward, result.reward[:, :1].expand(-1, 5))
 
 
-def test_mwal_weights_stay_on_the_simplex() -> None:
+def test_mwal_follows_syed_schapire_algorithm_1() -> None:
     g, batch = garnet_problem()
+    mdp, gamma, k, n = g.mdp, g.gamma, 100, 10
     trainer = oracle("mwal", g)
-    result = trainer.fit(batch, mdp=g.mdp)
-    ws = torch.stack(trainer.ws)
-    assert ws.shape == (10, 100)
-    assert bool((ws >= 0).all())
-    torch.testing.assert_close(ws.sum(-1), torch.ones(10, dtype=torch.float64))
-    theta = trainer.last_run.outcome.theta
-    torch.testing.assert_close(theta, ws.mean(0))
-    assert trainer.beta == pytest.approx(1 / (1 + np.sqrt(2 * np.log(100) / 10)))
-    # the mixture: the uniform average of the iterates' policies
-    torch.testing.assert_close(result.policy, torch.stack(trainer.last_run.policies).mean(0))
-    torch.testing.assert_close(result.policy.sum(-1), torch.ones(100, dtype=torch.float64))
+    result = trainer.fit(batch, mdp=mdp)
+    run = trainer.last_run
+    ws, mus, mu_e = torch.stack(trainer.ws), torch.stack(run.mus), run.mu_expert
+    assert ws.shape == (n, k) and len(run.policies) == n
+    # Algorithm 1: beta = 1 / (1 + sqrt(2 ln k / T)), W^(1) = 1, w^(t) = W^(t) / sum W^(t),
+    # G^(t) = ((1 - gamma)(mu^(t) - mu_E) + 2) / 4 in [0, 1], W^(t+1) = W^(t) beta^G^(t)
+    beta = 1 / (1 + np.sqrt(2 * np.log(k) / n))
+    assert trainer.beta == pytest.approx(beta, rel=1e-15)
+    big_w = torch.ones(k, dtype=torch.float64)
+    for t in range(n):
+        torch.testing.assert_close(ws[t], big_w / big_w.sum(), atol=1e-15, rtol=1e-12)
+        # pi^(t): optimal for R = w^(t) . xi, uniform over its greedy set (dense check), and
+        # the exact policy iteration's answer from a cold start
+        reward = ws[t][:, None].expand(-1, 5)
+        assert_best_response(mdp, run.policies[t], reward)
+        assert torch.equal(run.policies[t], greedy_policy_of_reward(mdp, reward))
+        # mu^(t): the exact feature expectations of pi^(t) (dense occupancy)
+        torch.testing.assert_close(mus[t], occupancy(mdp, run.policies[t]), atol=1e-12, rtol=0)
+        g_t = ((1 - gamma) * (mus[t] - mu_e) + 2) / 4
+        assert bool((g_t >= 0).all() and (g_t <= 1).all())
+        big_w = big_w * beta**g_t
+    # the output: the average w^(t) as the reward, the uniform mixture of pi^(1..T)
+    torch.testing.assert_close(run.outcome.theta, ws.mean(0))
+    torch.testing.assert_close(result.reward, ws.mean(0)[:, None].expand(-1, 5))
+    torch.testing.assert_close(result.policy, torch.stack(run.policies).mean(0))
+    # the logged gap is that of the mixture's mu, the mean of the mu^(t)
+    torch.testing.assert_close(
+        torch.tensor(run.gaps, dtype=torch.float64),
+        (mu_e - mus.cumsum(0) / torch.arange(1, n + 1)[:, None]).norm(dim=-1),
+        atol=1e-12,
+        rtol=0,
+    )
 
 
 def test_mwal_refuses_features_outside_unit_interval() -> None:
@@ -136,17 +242,41 @@ def test_mwal_refuses_features_outside_unit_interval() -> None:
         trainer.fit(batch, mdp=g.mdp)
 
 
-def test_mmp_loss_and_output_policy() -> None:
+def test_mmp_loss_and_subgradient_steps() -> None:
     g, batch = garnet_problem()
+    mdp = g.mdp
     loss = expert_loss_table(batch.expert.states, batch.expert.actions, 100, 5)
     seen = torch.unique(batch.expert.states)
     assert float(loss.sum()) == 4 * len(seen)  # one expert action per visited state
     assert float(loss[seen, g.expert_actions[seen]].abs().sum()) == 0
-    trainer = oracle("mmp", g)
-    result = trainer.fit(batch, mdp=g.mdp)
+    # the loss by hand: l(s, a) = 1 at the expert's states, for every action but the expert's
+    by_hand = torch.zeros(100, 5, dtype=torch.float64)
+    by_hand[seen] = 1.0
+    by_hand[seen, g.expert_actions[seen]] = 0.0
+    lam, step, n = 0.05, 1.5, 10
+    trainer = oracle("mmp", g, lam=lam, step=step)
+    result = trainer.fit(batch, mdp=mdp)
     assert result.policy_suffix == "_solver"
-    # its policy: the greedy policy of Q* of the returned reward (no loss augmentation)
-    torch.testing.assert_close(result.policy, greedy_policy_of_reward(g.mdp, result.reward))
+    run = trainer.last_run
+    mu_e = run.mu_expert
+    # Ratliff et al.'s subgradient method, rebuilt: theta_0 = 0; pi~_t optimal for the
+    # loss-augmented R = theta_{t-1} . xi + l; g_t = mu^{pi~_t} - mu_E + lam theta_{t-1};
+    # theta_t = theta_{t-1} - step / sqrt(t) g_t
+    theta = torch.zeros(100, dtype=torch.float64)
+    for t in range(1, n + 1):
+        policy, mu = run.policies[t - 1], run.mus[t - 1]
+        augmented = theta[:, None].expand(-1, 5) + by_hand
+        assert_best_response(mdp, policy, augmented)
+        assert torch.equal(policy, greedy_policy_of_reward(mdp, augmented))
+        torch.testing.assert_close(mu, occupancy(mdp, policy), atol=1e-12, rtol=0)
+        torch.testing.assert_close(
+            torch.tensor(run.gaps[t - 1], dtype=torch.float64), (mu_e - mu).norm()
+        )
+        theta = theta - step / np.sqrt(t) * (mu - mu_e + lam * theta)
+    torch.testing.assert_close(run.outcome.theta, theta, atol=1e-12, rtol=0)
+    torch.testing.assert_close(result.reward, theta[:, None].expand(-1, 5), atol=1e-12, rtol=0)
+    # its policy: optimal for the returned reward (no loss augmentation), by a dense check
+    assert_best_response(mdp, result.policy, result.reward)
 
 
 def test_fit_logs_the_gap_and_evaluates_the_output() -> None:
@@ -241,6 +371,30 @@ def test_unknown_dynamics_end_to_end(name: str) -> None:
     g, batch = garnet_problem()
     result = ALGOS[name](features=TabularFeatures(100), n_iterations=2).fit(batch, mdp=None)
     check_finite(result, 2 + (name == "mmp"))
+
+
+@pytest.mark.parametrize("name", list(ALGOS))
+def test_unknown_dynamics_mus_are_exact_in_the_ridge_model(name: str) -> None:
+    """On data where every (s, a) appears N_PER_PAIR times with successors in the proportions
+    of a (rounded) Garnet (tests/test_solvers.py), off-policy LSTD-mu with ridge r is exact in
+    the equivalent model: features c xi, discount c gamma, c = n / (n + r). So every mu^pi(rho)
+    the trainer records is c times the dense occupancy of pi under the discount c gamma."""
+    mdp, data = exact_count_data()
+    g, garnet_batch = garnet_problem()
+    batch = Batch(garnet_batch.expert, data, 5, g.gamma, 100)  # D_R: the counted data only
+    mu_ridge = 0.1
+    trainer = ALGOS[name](features=TabularFeatures(100), n_iterations=3, mu_ridge=mu_ridge)
+    result = trainer.fit(batch, mdp=None)
+    check_finite(result, 3 + (name == "mmp"))
+    run = trainer.last_run
+    c = N_PER_PAIR / (N_PER_PAIR + mu_ridge)
+    policies, mus = list(run.policies), list(run.mus)
+    if name == "proj":  # and its start, the uniform policy
+        policies, mus = policies + trainer.policies[:1], mus + trainer.mus[:1]
+    assert len(policies) == len(mus) == 3 + (name == "proj")
+    for policy, mu in zip(policies, mus, strict=True):
+        truth = c * occupancy(mdp, policy, gamma=c * g.gamma)
+        torch.testing.assert_close(mu, truth, atol=1e-10, rtol=0)
 
 
 @pytest.mark.slow
