@@ -344,7 +344,7 @@ def make_trainer(
     if cfg.algo in ("classif", "rcal"):
         return score_learner(cfg.algo)
     # CSI: step 1 a score learner, step 2 a head
-    head = cfg.csi_head or ("exact" if cfg.known_dynamics and problem.mdp is not None else "ridge")
+    head = csi_head(cfg, problem)
     if head == "exact" and not (cfg.known_dynamics and problem.mdp is not None):
         raise UsageError("--csi-head exact needs the model: use --known-dynamics on a model env")
     head_input = _tree_input(problem) if head == "tree" else make_features(cfg, problem)
@@ -454,6 +454,28 @@ def fit_problem(
     return result, metrics
 
 
+def csi_head(cfg: TrainConfig, problem: Problem) -> str:
+    """CSI's step 2: ``cfg.csi_head``, else ``exact`` when the learner sees a model, else
+    ``ridge``."""
+    if cfg.csi_head is not None:
+        return cfg.csi_head
+    return "exact" if cfg.known_dynamics and problem.mdp is not None else "ridge"
+
+
+def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
+    """``cfg`` with the defaults the run chose written out (``config.json``): the run directory,
+    ``lr`` for the optimiser and, for CSI, the head (``logdir`` None stays None: the run
+    directory, wherever it is). Fed back with another ``out`` it reproduces the run."""
+    from trainers.base import default_lr
+
+    return dataclasses.replace(
+        cfg,
+        out=str(out),
+        lr=default_lr(cfg.optimizer) if cfg.lr is None else cfg.lr,
+        csi_head=csi_head(cfg, problem) if cfg.algo == "csi" else cfg.csi_head,
+    )
+
+
 def run(cfg: TrainConfig) -> dict[str, Any]:
     """Train, evaluate and write the run directory; returns the metrics."""
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
@@ -467,7 +489,7 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
         problem = make_problem(cfg)
         logger = RunLogger(cfg.logdir or tmp)
         result, metrics = fit_problem(cfg, problem, logger)
-        _write_json(tmp / "config.json", dataclasses.asdict(cfg))
+        _write_json(tmp / "config.json", dataclasses.asdict(resolve(cfg, problem, out)))
         _write_json(tmp / "metrics.json", metrics)
         if result.policy is not None:
             np.save(tmp / "policy.npy", result.policy.cpu().numpy())
@@ -478,7 +500,9 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
         if result.score is not None:
             torch.save(result.score.state_dict(), tmp / "score.pt")
         if "T" in metrics:
-            logger.hparams(dataclasses.asdict(cfg), {"hparam/T": metrics["T"]})
+            logger.hparams(
+                dataclasses.asdict(resolve(cfg, problem, out)), {"hparam/T": metrics["T"]}
+            )
         logger.close()
         os.replace(tmp, out)
     except BaseException:

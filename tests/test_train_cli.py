@@ -340,19 +340,26 @@ def test_linear_score_run_directory_is_consistent(
     with torch.no_grad():
         table = score(torch.arange(garnet.n_states)).numpy()
     assert np.array_equal(policy, _np_greedy(table))
-    # config.json: the flags passed, every other field at its dataclass default
+    # config.json: the flags passed, the defaults the run resolved (the run directory, the
+    # subgradient's step scale 3), every other field at its dataclass default
     config = json.loads((out / "config.json").read_text())
     expected = dataclasses.asdict(train.TrainConfig())
     expected.update(
         algo="classif",
         seed=3,
         out=str(out),
+        lr=3.0,
         steps=20,
         no_progress=True,
         expert_horizon=10,
         nonexpert_trajectories=50,
     )
     assert config == expected
+    # fed back, the resolved config trains the same policy
+    again = train.run(train.TrainConfig(**{**config, "out": str(tmp_path / "again")}))
+    assert again["T"] == metrics["T"]
+    policy_again = np.load(tmp_path / "again" / "policy.npy", allow_pickle=False)
+    assert np.array_equal(policy_again, policy)
     # train_accuracy: the probability that policy.npy picks the expert's action on D_E, with
     # D_E rebuilt from config.json alone
     expert = train.make_problem(train.TrainConfig(**config)).expert
@@ -454,3 +461,16 @@ def test_bad_flags_exit_2_in_one_line_and_write_nothing(
     assert "Traceback" not in err and stdout == ""
     assert not (tmp_path / "r").exists()
     assert not list(tmp_path.glob(".r.*")), "the temporary directory must be gone"
+
+
+def test_config_json_names_the_defaults_a_csi_run_chose(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """With the model CSI's head defaults to exact, without it to ridge; Adam's lr to 1e-2."""
+    for flags, head in (([], "exact"), (["--no-known-dynamics"], "ridge")):
+        out = tmp_path / head
+        argv = ["--algo", "csi", "--csi-score", "classif", "--optimizer", "adam", *flags]
+        rc, _, err = _run([*argv, "--out", str(out), *FAST], capsys)
+        assert rc == 0, err
+        config = json.loads((out / "config.json").read_text())
+        assert (config["csi_head"], config["lr"], config["out"]) == (head, 1e-2, str(out))

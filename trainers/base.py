@@ -36,7 +36,14 @@ from lfd_torch.scores import ScoreFunction, greedy_policy_of_score
 if TYPE_CHECKING:
     from trainers.constraints import RewardConstraint
 
-__all__ = ["Batch", "FitResult", "NormalizedSubgradient", "Trainer", "seed_everything"]
+__all__ = [
+    "Batch",
+    "FitResult",
+    "NormalizedSubgradient",
+    "Trainer",
+    "default_lr",
+    "seed_everything",
+]
 
 OptimizerName = Literal["subgradient", "adam"]
 
@@ -45,6 +52,17 @@ def seed_everything(seed: int) -> torch.Generator:
     """The one seeding helper: seeds torch's global RNG and returns a dedicated generator."""
     torch.manual_seed(seed)
     return torch.Generator().manual_seed(seed)
+
+
+DEFAULT_LR = {"subgradient": 3.0, "adam": 1e-2}
+
+
+def default_lr(optimizer: str) -> float:
+    """The ``lr`` a trainer uses when given None: the normalised subgradient's step scale (the
+    authors' schedule) or Adam's learning rate."""
+    if optimizer not in DEFAULT_LR:
+        raise ValueError(f"optimizer must be one of {sorted(DEFAULT_LR)}, got {optimizer!r}")
+    return DEFAULT_LR[optimizer]
 
 
 @dataclass(frozen=True)
@@ -205,9 +223,10 @@ class Trainer:
         return data + constraint, data, constraint
 
     def _make_optimizer(self, params: list[Tensor]) -> torch.optim.Optimizer:
+        lr = default_lr(self.optimizer) if self.lr is None else self.lr
         if self.optimizer == "adam":
-            return torch.optim.Adam(params, lr=1e-2 if self.lr is None else self.lr)
-        return NormalizedSubgradient(params, scale=3.0 if self.lr is None else self.lr)
+            return torch.optim.Adam(params, lr=lr)
+        return NormalizedSubgradient(params, scale=lr)
 
     def fit(
         self,
