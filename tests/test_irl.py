@@ -75,12 +75,40 @@ def test_scirl_on_full_coverage_recovers_a_good_reward() -> None:
     assert torch.equal(result.reward, result.reward[:, :1].expand(-1, 5))
 
 
-def test_scirl_monte_carlo_and_state_action_features_run() -> None:
+def test_scirl_monte_carlo_and_state_action_features_learn() -> None:
     batch, g = problem(0, horizon=50)
+    t_uniform = normalized_error(g.mdp, uniform_policy(100, 5)).item()  # 0.78
     for kwargs in ({"mu": "mc"}, {"reward_features": "state-action"}):
         result = SCIRLTrainer(features=TabularFeatures(100), steps=100, **kwargs).fit(batch)
         t = normalized_error_of_reward(g.mdp, result.reward).item()
-        assert np.isfinite(t) and result.reward.shape == (100, 5)
+        assert t < t_uniform / 2, kwargs  # measured 0.26 (mc) and 0.17 (state-action)
+        # a state-only basis gives one reward per state, a state-action basis one per action
+        per_action = bool((result.reward != result.reward[:, :1]).any())
+        assert per_action is ("reward_features" in kwargs), kwargs
+
+
+def test_monte_carlo_feature_expectations_by_hand() -> None:
+    """Visited (s, a): the mean of its Monte-Carlo sums; the other actions of a visited state:
+    gamma times the mean over its visited actions (the heuristic); unvisited states: 0."""
+    from types import SimpleNamespace
+
+    from trainers.scirl import _MonteCarloTable
+
+    d_e = SimpleNamespace(
+        states=torch.tensor([0, 0, 1, 3, 3]), actions=torch.tensor([0, 0, 1, 0, 1])
+    )
+    sums = torch.tensor([[1.0, 0.0], [3.0, 2.0], [5.0, 1.0], [2.0, 2.0], [4.0, 0.0]])
+    table = _MonteCarloTable(d_e, sums.double(), n_states=4, n_actions=2, gamma=0.5).table
+    expected = torch.tensor(
+        [
+            [[2.0, 1.0], [1.0, 0.5]],  # (0, 0) seen twice: mean; (0, 1): 0.5 * that
+            [[2.5, 0.5], [5.0, 1.0]],  # (1, 1) seen once; (1, 0): 0.5 * it
+            [[0.0, 0.0], [0.0, 0.0]],  # state 2 never visited
+            [[2.0, 2.0], [4.0, 0.0]],  # both actions of state 3 seen: their own sums
+        ],
+        dtype=torch.float64,
+    )
+    torch.testing.assert_close(table, expected, rtol=0, atol=0)
 
 
 def deterministic_mdp(seed: int = 0) -> TabularMDP:
