@@ -9,7 +9,7 @@ import torch
 from lfd_torch import losses as L
 from lfd_torch.data import Transitions
 from lfd_torch.features import TabularFeatures
-from lfd_torch.mdp import j_star
+from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.scores import LinearScore
 from tests.conftest import random_mdp
 from trainers import Batch, L1Sparsity, L2Reward, StateOnlyReward, implied_reward
@@ -107,6 +107,13 @@ def test_state_only_penalty_by_hand() -> None:
     )
     # |1 - 2| + |3 - 2| + |5 - 5| over 3
     assert StateOnlyReward().penalty(score, batch, None).item() == pytest.approx(2 / 3)
+    # with the model: every action leads to state 2, where max Q = 0, so J*Q = Q over all
+    # (s, a); state means 2, 2.5, 0: (|1-2| + |3-2| + |5-2.5| + |0-2.5| + 0 + 0) / 6
+    mdp = TabularMDP(
+        torch.full((3, 2, 1), 2), torch.ones(3, 2, 1, dtype=torch.float64), torch.zeros(3, 2), 0.5
+    )
+    torch.testing.assert_close(implied_reward(score, batch, mdp), score.theta.detach())
+    assert StateOnlyReward().penalty(score, batch, mdp).item() == pytest.approx(7 / 6)
 
 
 def test_expected_accuracy_counts_ties_fractionally() -> None:
