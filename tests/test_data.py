@@ -405,3 +405,31 @@ def test_sample_env_box_observations_and_truncation(tmp_path: Path) -> None:
     boxed = gymnasium.make("MountainCarContinuous-v0")
     with pytest.raises(ValueError, match="Discrete action space"):
         sample_env(boxed, random_action, n_trajectories=1, horizon=1, rng=0)
+
+
+class _ShiftedChain(gymnasium.Env):
+    """Observations Discrete(3, start=10), actions Discrete(2, start=-1): action -1 stays,
+    action 0 moves one state up (wrapping), from observation 10 at reset."""
+
+    observation_space = gymnasium.spaces.Discrete(3, start=10)
+    action_space = gymnasium.spaces.Discrete(2, start=-1)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.state = 0
+        return 10 + self.state, {}
+
+    def step(self, action):
+        if action == 0:
+            self.state = (self.state + 1) % 3
+        return 10 + self.state, 0.0, False, False, {}
+
+
+def test_sample_env_shifts_discrete_spaces_with_a_start_to_zero() -> None:
+    moves = iter([0, -1, 0, 0])  # states 0 -> 1 -> 1 -> 2 -> 0, stored from 0
+    data = sample_env(
+        _ShiftedChain(), lambda obs, rng: next(moves), n_trajectories=1, horizon=4, rng=0
+    )
+    assert data.states.tolist() == [0, 1, 1, 2]
+    assert data.actions.tolist() == [1, 0, 1, 1]
+    assert data.next_states.tolist() == [1, 1, 2, 0]
