@@ -270,6 +270,8 @@ def make_score(cfg: TrainConfig, features: StateFeatures, n_actions: int) -> Sco
             hidden = tuple(int(h) for h in cfg.hidden.split(",") if h.strip())
         except ValueError as err:
             raise UsageError(f"--hidden {cfg.hidden!r}: expected widths like 64,64") from err
+        if hidden and min(hidden) < 1:
+            raise UsageError(f"--hidden {cfg.hidden!r}: every width must be >= 1, e.g. 64,64")
         generator = torch.Generator().manual_seed(cfg.seed)
         return MLPScore(features, n_actions, hidden=hidden, generator=generator)
     return LinearScore(features, n_actions)

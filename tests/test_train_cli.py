@@ -410,7 +410,7 @@ _FL = ["--env", "FrozenLake-v1", "--env-kwargs", '{"is_slippery": false}']
         ),
         pytest.param(
             ["--score", "mlp", "--hidden", "0"],
-            r"^error: hidden widths must be >= 1",
+            r"^error: --hidden '0': every width must be >= 1",
             id="hidden-zero",
         ),
         pytest.param(
