@@ -491,7 +491,8 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
         problem = make_problem(cfg)
         logger = RunLogger(cfg.logdir or tmp)
         result, metrics = fit_problem(cfg, problem, logger)
-        _write_json(tmp / "config.json", dataclasses.asdict(resolve(cfg, problem, out)))
+        resolved = dataclasses.asdict(resolve(cfg, problem, out))
+        _write_json(tmp / "config.json", resolved)
         _write_json(tmp / "metrics.json", metrics)
         if result.policy is not None:
             np.save(tmp / "policy.npy", result.policy.cpu().numpy())
@@ -502,9 +503,7 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
         if result.score is not None:
             torch.save(result.score.state_dict(), tmp / "score.pt")
         if "T" in metrics:
-            logger.hparams(
-                dataclasses.asdict(resolve(cfg, problem, out)), {"hparam/T": metrics["T"]}
-            )
+            logger.hparams(resolved, {"hparam/T": metrics["T"]})
         logger.close()
         os.replace(tmp, out)
     except BaseException:

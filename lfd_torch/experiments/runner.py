@@ -372,7 +372,7 @@ def run_sweep(
     if progress is None and not sys.stderr.isatty():
         bar: Any = LogProgress(total, len(store.done))  # a log file: plain lines, no bar
     else:
-        bar = _progress(total, len(store.done), bool(progress) or progress is None)
+        bar = _progress(total, len(store.done), progress is not False)
     workers = workers or os.cpu_count() or 1
     start = time.perf_counter()
     try:
