@@ -347,6 +347,12 @@ def test_the_paper_preset_keeps_the_hash_of_the_committed_paper_run() -> None:
     assert sweep_from_args(build_parser().parse_args(["--preset", "paper"])) == paper
     flagged = sweep_from_args(build_parser().parse_args(["--preset", "paper", "--shared-data"]))
     assert flagged.shared_data and flagged.config_hash() != meta["hash"]
+    deeper = sweep_from_args(
+        build_parser().parse_args(["--preset", "paper", "--boost-depth", "10"])
+    )
+    assert deeper.boost_depth == 10 and deeper.config_hash() != meta["hash"]
+    with pytest.raises(ValueError, match="boost_depth must be >= 1"):
+        Sweep(boost_depth=0).validate()
 
 
 def test_shared_data_gives_the_figures_of_one_d_the_same_data_sets(tmp_path: Path) -> None:
@@ -422,7 +428,7 @@ def test_each_figure_gives_its_learners_the_specs_setting(
     monkeypatch.setattr(train, "make_features", features_spy)
     monkeypatch.setattr(train, "_tree_input", tree_input_spy)
     sweep = Sweep(figures=(figure,), h_grid=(5,), n_garnets=1, n_datasets=1, steps=5)
-    sweep = Sweep(**{**sweep.to_json(), "boost_steps": 3, "solver_iterations": 2})
+    sweep = Sweep(**{**sweep.to_json(), "boost_steps": 3, "solver_iterations": 2, "boost_depth": 9})
     records = run_unit(sweep, Unit(figure, 0, 0), sweep.config_hash())
     known, basis = SPEC_SETTINGS[figure]
     assert [r["algo"] for r in records] == list(sweep.algorithms)
@@ -435,4 +441,5 @@ def test_each_figure_gives_its_learners_the_specs_setting(
         elif name not in ("RCAL", "CSI"):  # boosted RCAL's trees split on coordinates
             assert basis in row["features"], (name, row["features"])
         assert (cfg.score == "boosted") is (name in ("RCAL", "CSI")), name
+        assert cfg.boost_depth == 9, name  # the sweep's depth reaches boosted RCAL
     assert by_algo["CSI"]["cfg"].csi_head == ("exact" if known else "tree")

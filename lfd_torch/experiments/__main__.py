@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
         "h_ne",
         "steps",
         "boost_steps",
+        "boost_depth",
         "solver_iterations",
         "seed",
     ):

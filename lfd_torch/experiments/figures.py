@@ -92,6 +92,9 @@ class Sweep:
     # figures of the same d draw the same (D_E, D_NE) on a Garnet (SPEC is silent; off: each
     # figure draws its own, as the committed paper run did)
     shared_data: bool = False
+    # max depth of boosted RCAL's regression trees (RCAL and CSI's step 1); SPEC is silent, 6 is
+    # this project's choice and the committed paper run's (scripts/diagnose_boost_depth.py)
+    boost_depth: int = 6
 
     def to_json(self) -> dict[str, Any]:
         out = json.loads(json.dumps(dataclasses.asdict(self)))
@@ -114,12 +117,14 @@ class Sweep:
             algorithm_overrides(name, FIGURES[7])
         if min(self.n_garnets, self.n_datasets, self.l_e, self.l_ne, self.h_ne) < 1:
             raise ValueError("n_garnets, n_datasets, L_E, L_NE and H_NE must be >= 1")
+        if self.boost_depth < 1:
+            raise ValueError(f"boost_depth must be >= 1, got {self.boost_depth}")
         if not self.h_grid or min(self.h_grid) < 2:
             raise ValueError("every H_E must be >= 2 (LSTD-mu pairs consecutive expert steps)")
         return self
 
 
-_LATER_FIELDS = ("shared_data",)
+_LATER_FIELDS = ("shared_data", "boost_depth")
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(Sweep) if f.name in _LATER_FIELDS}
 
 

@@ -124,6 +124,7 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
                 gamma=sweep.gamma,
                 seed=seed % 2**31,
                 steps=sweep.boost_steps if boosted else sweep.steps,
+                boost_depth=sweep.boost_depth,
                 no_progress=True,
                 expert_trajectories=sweep.l_e,
                 expert_horizon=h_e,
