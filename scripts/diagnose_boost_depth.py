@@ -17,15 +17,17 @@ seeds and settings otherwise (``lfd_torch.experiments.runner.unit_data``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
+from typing import Any
 
 import numpy as np
 import torch
 
 from envs import make_garnet
-from lfd_torch.experiments.figures import FIGURES, Sweep, algorithm_overrides
-from lfd_torch.experiments.runner import Unit, data_seed, unit_data
-from lfd_torch.train import Evaluator, TrainConfig, fit_problem, garnet_problem
+from lfd_torch.experiments.figures import FIGURES, Sweep
+from lfd_torch.experiments.runner import Unit, unit_config, unit_data
+from lfd_torch.train import Evaluator, fit_problem, garnet_problem
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -58,31 +60,11 @@ def main(argv: list[str] | None = None) -> int:
             unit = Unit(args.figure, garnet_seed, 0)
             d_e, d_ne = unit_data(sweep, unit, garnet, h_e)
             problem = garnet_problem(garnet, d_e, d_ne, sweep.gamma)
-            common = {
-                "n_dims": fig.d,
-                "garnet_seed": garnet_seed,
-                "gamma": sweep.gamma,
-                "seed": data_seed(sweep, unit, h_e) % 2**31,
-                "no_progress": True,
-                "expert_trajectories": sweep.l_e,
-                "expert_horizon": h_e,
-                "nonexpert_trajectories": sweep.l_ne,
-                "nonexpert_horizon": sweep.h_ne,
-            }
-            runs: list[tuple[object, TrainConfig]] = [
-                (
-                    "Classif",
-                    TrainConfig(**common, **algorithm_overrides("Classif", fig), steps=sweep.steps),
-                )
-            ]
+            # the sweep's own configs, the depth changed through the sweep
+            runs: list[tuple[object, Any]] = [("Classif", unit_config(sweep, unit, "Classif", h_e))]
             for depth in args.depths:
-                cfg = TrainConfig(
-                    **common,
-                    **algorithm_overrides("RCAL", fig),
-                    steps=sweep.boost_steps,
-                    boost_depth=depth,
-                )
-                runs.append((depth, cfg))
+                deeper = dataclasses.replace(sweep, boost_depth=depth)
+                runs.append((depth, unit_config(deeper, unit, "RCAL", h_e)))
             for key, cfg in runs:
                 start = time.perf_counter()
                 _, metrics = fit_problem(cfg, problem, evaluator=evaluator)

@@ -128,13 +128,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     wall = time.perf_counter() - start
-    if not args.no_report:
-        from lfd_torch.experiments.aggregate import write_all
+    from lfd_torch.experiments.aggregate import load_records, write_report
 
-        write_all(store.path, out)
-    n_records = sum(1 for line in store.path.open() if line.strip())
+    records = load_records(store.path)  # read once, for the report and the count
+    if not args.no_report:
+        write_report(records, out)
     figs = ",".join(str(f) for f in sweep.figures)
-    print(f"figures {figs}: {n_records} records in {store.path} | {wall:.1f}s")
+    print(f"figures {figs}: {len(records)} records in {store.path} | {wall:.1f}s")
     return 0
 
 

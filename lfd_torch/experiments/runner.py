@@ -31,6 +31,7 @@ __all__ = [
     "Unit",
     "units_of",
     "run_unit",
+    "unit_config",
     "ResultStore",
     "run_sweep",
     "SweepMismatch",
@@ -96,12 +97,37 @@ def unit_data(sweep: Sweep, unit: Unit, garnet: Any, h_e: int) -> tuple[Any, Any
     return d_e, d_ne
 
 
+def unit_config(sweep: Sweep, unit: Unit, name: str, h_e: int) -> Any:
+    """The :class:`~lfd_torch.train.TrainConfig` of algorithm ``name`` in ``unit`` at
+    ``H_E = h_e``: the figure's setting, the sweep's optimisation settings, the data seed."""
+    from lfd_torch.train import TrainConfig
+
+    fig = FIGURES[unit.figure]
+    overrides = algorithm_overrides(name, fig)
+    boosted = overrides.get("score") == "boosted"
+    return TrainConfig(
+        n_dims=fig.d,
+        garnet_seed=unit.garnet,
+        gamma=sweep.gamma,
+        seed=data_seed(sweep, unit, h_e) % 2**31,
+        steps=sweep.boost_steps if boosted else sweep.steps,
+        boost_depth=sweep.boost_depth,
+        no_progress=True,
+        expert_trajectories=sweep.l_e,
+        expert_horizon=h_e,
+        nonexpert_trajectories=sweep.l_ne,
+        nonexpert_horizon=sweep.h_ne,
+        solver_iterations=sweep.solver_iterations,
+        **overrides,
+    )
+
+
 def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> list[dict[str, Any]]:
     """Every algorithm and H_E of ``sweep`` on Garnet ``unit.garnet``, data set ``unit.dataset``."""
     import torch
 
     from envs import make_garnet
-    from lfd_torch.train import Evaluator, TrainConfig, fit_problem, garnet_problem
+    from lfd_torch.train import Evaluator, fit_problem, garnet_problem
 
     torch.set_num_threads(threads)
     fig = FIGURES[unit.figure]
@@ -116,23 +142,7 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
         # fits run on this data set, by config, with their seconds (reused fits included)
         fitted: dict[str, tuple[Any, float]] = {}
         for name in sweep.algorithms:
-            overrides = algorithm_overrides(name, fig)
-            boosted = overrides.get("score") == "boosted"
-            cfg = TrainConfig(
-                n_dims=fig.d,
-                garnet_seed=unit.garnet,
-                gamma=sweep.gamma,
-                seed=seed % 2**31,
-                steps=sweep.boost_steps if boosted else sweep.steps,
-                boost_depth=sweep.boost_depth,
-                no_progress=True,
-                expert_trajectories=sweep.l_e,
-                expert_horizon=h_e,
-                nonexpert_trajectories=sweep.l_ne,
-                nonexpert_horizon=sweep.h_ne,
-                solver_iterations=sweep.solver_iterations,
-                **overrides,
-            )
+            cfg = unit_config(sweep, unit, name, h_e)
             # a learner that builds on another's fit takes the run of the same fit on the same
             # data: CSI the RCAL run (SPEC section 8: "CSI reuses that score function"), linear
             # RCAL the Classif run it starts from. Same learner, settings, seed and data: the
