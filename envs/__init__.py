@@ -4,7 +4,7 @@ Importing this package registers ``lfd/Garnet-v0`` (episodes truncated after 100
 default)::
 
     import gymnasium
-    import envs  # noqa: F401  (registers lfd/Garnet-v0)
+    import lfd_torch.envs  # noqa: F401  (registers lfd/Garnet-v0)
 
     env = gymnasium.make("lfd/Garnet-v0", n_dims=2, obs_type="coords", max_episode_steps=50)
 """
@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import gymnasium
 
-from envs.garnet import Garnet, grid_coords, load_mdp_npz, make_garnet
-from envs.garnet_env import GarnetEnv
+from lfd_torch.envs.garnet import Garnet, grid_coords, load_mdp_npz, make_garnet
+from lfd_torch.envs.garnet_env import GarnetEnv
 
 __all__ = ["Garnet", "GarnetEnv", "grid_coords", "load_mdp_npz", "make_garnet"]
 
@@ -24,6 +24,6 @@ GARNET_ID = "lfd/Garnet-v0"
 if GARNET_ID not in gymnasium.registry:
     gymnasium.register(
         id=GARNET_ID,
-        entry_point="envs.garnet_env:GarnetEnv",
+        entry_point="lfd_torch.envs.garnet_env:GarnetEnv",
         max_episode_steps=100,
     )

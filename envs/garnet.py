@@ -292,7 +292,7 @@ class Garnet:
             raise ValueError(
                 f"{_resolve(path)}: coords [{s}, {d}] are not the row-major grid "
                 f"{{0..side-1}}^{d} of a Garnet with {s} states; write them with "
-                "envs.garnet.grid_coords(d, side)"
+                "lfd_torch.envs.garnet.grid_coords(d, side)"
             )
         return cls._from_mdp(
             mdp, coords, n_dims=d, side=side, sigma=None, reward_fraction=None, seed=None

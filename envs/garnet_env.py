@@ -2,7 +2,7 @@
 
 The environment samples the Garnet's dynamics: ``reset`` draws ``s_0`` uniformly (rho, SPEC
 section 2) and ``step(a)`` draws ``s' ~ P(.|s, a)`` and pays ``R_E(s, a)``. Episodes never
-terminate; registration (``lfd/Garnet-v0`` in :mod:`envs`) truncates them with
+terminate; registration (``lfd/Garnet-v0`` in :mod:`lfd_torch.envs`) truncates them with
 ``max_episode_steps``. The model is exposed, as in seals' tabular environments: ``env.unwrapped``
 has ``.mdp``, ``.coords``, ``.expert_policy`` and ``.garnet``.
 """
@@ -16,7 +16,7 @@ import numpy as np
 from gymnasium import spaces
 from torch import Tensor
 
-from envs.garnet import Garnet, make_garnet
+from lfd_torch.envs.garnet import Garnet, make_garnet
 from lfd_torch.mdp import TabularMDP
 
 __all__ = ["GarnetEnv", "ObsType"]
@@ -41,8 +41,8 @@ class GarnetEnv(gym.Env[Any, np.int64]):
     Args:
         garnet: wrap this Garnet; when given, the construction arguments below are ignored.
         n_dims, side, n_actions, branching, sigma, reward_fraction, gamma, seed: passed to
-            :func:`envs.garnet.make_garnet` (``seed`` names the MDP; the episode randomness is
-            seeded by ``reset(seed=...)``).
+            :func:`~lfd_torch.envs.garnet.make_garnet` (``seed`` names the MDP; the episode
+            randomness is seeded by ``reset(seed=...)``).
         obs_type: one of ``"index"``, ``"coords"``, ``"onehot"``.
         render_mode: must be ``None`` (nothing to render).
     """
@@ -83,7 +83,9 @@ class GarnetEnv(gym.Env[Any, np.int64]):
                 seed=seed,
             )
         elif not isinstance(garnet, Garnet):
-            raise TypeError(f"garnet must be an envs.garnet.Garnet, got {type(garnet).__name__}")
+            raise TypeError(
+                f"garnet must be an lfd_torch.envs.Garnet, got {type(garnet).__name__}"
+            )
         self.garnet = garnet
         self.obs_type = obs_type
         self.render_mode = render_mode

@@ -126,7 +126,7 @@ class BoostedScore(ScoreFunction):
     """The nonparametric score function of RCAL's boosted form: an additive ensemble of
     regression trees on (state input, one-hot action), ``Q(s, a) = sum_k eta_k h_k(x(s), a)``.
 
-    Trees are scikit-learn regressors fitted by :class:`trainers.rcal.BoostedRCALTrainer`
+    Trees are scikit-learn regressors fitted by :class:`lfd_torch.trainers.rcal.BoostedRCALTrainer`
     (functional subgradient descent); ``n_used`` truncates the ensemble (the best iterate is a
     prefix of it). It has no torch parameters: it is fitted, not optimised by autograd.
 

@@ -157,7 +157,7 @@ class Problem:
 
 
 def _garnet_problem(cfg: TrainConfig) -> Problem:
-    from envs import make_garnet
+    from lfd_torch.envs import make_garnet
 
     garnet = make_garnet(cfg.n_dims, gamma=cfg.gamma, seed=cfg.garnet_seed)
     rng = np.random.default_rng(cfg.seed)
@@ -209,7 +209,7 @@ def _load_demos(path: str, n_states: int | None, n_actions: int) -> Transitions:
 def _env_problem(cfg: TrainConfig) -> Problem:
     import gymnasium as gym
 
-    import envs  # noqa: F401  (registers lfd/ ids)
+    import lfd_torch.envs  # noqa: F401  (registers lfd/ ids)
 
     if cfg.demos is None:
         raise UsageError(f"--env {cfg.env} needs --demos FILE.npz (expert Transitions)")
@@ -291,9 +291,9 @@ def make_trainer(
     cfg: TrainConfig, problem: Problem, logger: RunLogger, step1: Any | None = None
 ) -> Any:
     """The learner ``cfg`` names, wired to the run's basis, logger, seed and device. ``step1``
-    is a fitted :class:`~trainers.base.FitResult` on the same data to build on instead of
+    is a fitted :class:`~lfd_torch.trainers.base.FitResult` on the same data to build on instead of
     refitting it: CSI's step 1, or linear RCAL's Classif warm start."""
-    import trainers as T
+    import lfd_torch.trainers as T
 
     common: dict[str, Any] = {
         "seed": cfg.seed,
@@ -418,7 +418,7 @@ def fit_problem(
     """
     logger = logger or RunLogger(None)
     trainer = make_trainer(cfg, problem, logger, step1=step1)
-    from trainers import Batch
+    from lfd_torch.trainers import Batch
 
     batch = Batch(
         problem.expert, problem.transitions, problem.n_actions, problem.gamma, problem.n_states
@@ -468,7 +468,7 @@ def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
     """``cfg`` with the defaults the run chose written out (``config.json``): the run directory,
     ``lr`` for the optimiser and, for CSI, the head (``logdir`` None stays None: the run
     directory, wherever it is). Fed back with another ``out`` it reproduces the run."""
-    from trainers.base import default_lr
+    from lfd_torch.trainers.base import default_lr
 
     return dataclasses.replace(
         cfg,

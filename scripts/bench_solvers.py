@@ -62,8 +62,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from envs import Garnet, make_garnet
 from lfd_torch.atomic import atomic_write_text
+from lfd_torch.envs import Garnet, make_garnet
 from lfd_torch.mdp import (
     TabularMDP,
     bellman_residual,

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from envs import make_garnet
+from lfd_torch.envs import make_garnet
 from lfd_torch.experiments.figures import FIGURES, Sweep
 from lfd_torch.experiments.runner import Unit, unit_config, unit_data
 from lfd_torch.train import Evaluator, fit_problem, garnet_problem

@@ -28,13 +28,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from envs import make_garnet
 from lfd_torch.data import uniform_policy
+from lfd_torch.envs import make_garnet
 from lfd_torch.experiments.figures import Sweep
 from lfd_torch.experiments.runner import Unit, unit_data
 from lfd_torch.features import RBFFeatures, StateFeatures
 from lfd_torch.train import Evaluator, garnet_problem
-from trainers import Batch, MWALTrainer
+from lfd_torch.trainers import Batch, MWALTrainer
 
 
 class _Table(StateFeatures):

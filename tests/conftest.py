@@ -31,9 +31,9 @@ def random_mdp(
 def small_problem(seed: int = 0) -> tuple[Any, TabularMDP, Any]:
     """A d=2 Garnet's ``(Batch, mdp, garnet)``: 5 expert trajectories of 10 steps, and with them
     50 uniform ones of 5 steps as the transitions D_R."""
-    from envs import make_garnet
     from lfd_torch.data import sample_mdp, uniform_policy
-    from trainers import Batch
+    from lfd_torch.envs import make_garnet
+    from lfd_torch.trainers import Batch
 
     g = make_garnet(2, seed=seed)
     rng = np.random.default_rng(seed)

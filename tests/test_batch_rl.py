@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from envs import make_garnet
 from lfd_torch.batch_rl import exact_feature_expectations, lstd_mu, monte_carlo_mu
 from lfd_torch.data import Transitions, sample_mdp
+from lfd_torch.envs import make_garnet
 from lfd_torch.features import StateActionFeatures, TabularFeatures
 from lfd_torch.mdp import q_pi
 from tests.conftest import random_mdp

@@ -15,9 +15,9 @@ from gymnasium.utils.env_checker import check_env
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import envs
-from envs import Garnet, GarnetEnv, load_mdp_npz, make_garnet
-from envs.garnet import grid_coords
+import lfd_torch.envs as envs
+from lfd_torch.envs import Garnet, GarnetEnv, load_mdp_npz, make_garnet
+from lfd_torch.envs.garnet import grid_coords
 from lfd_torch.mdp import TabularMDP, bellman_residual, solve
 
 OBS_TYPES = ["index", "coords", "onehot"]

@@ -194,7 +194,7 @@ def test_a_learner_reusing_a_fit_of_its_unit_equals_one_fitting_its_own(
     8) and linear RCAL the Classif run it starts from: the shared fit runs once per data set,
     and the records must be those of a learner that runs it itself, with seconds that count
     the fit it reused."""
-    import trainers
+    import lfd_torch.trainers as trainers
     from lfd_torch.experiments.runner import Unit, run_unit
 
     fits = []

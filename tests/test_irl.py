@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 import torch
 
-from envs import make_garnet
 from lfd_torch.data import Transitions, sample_mdp, uniform_policy
+from lfd_torch.envs import make_garnet
 from lfd_torch.evaluation import normalized_error, normalized_error_of_reward
 from lfd_torch.features import CoordinateFeatures, RBFFeatures, TabularFeatures
 from lfd_torch.losses import exact_bellman_l1
 from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.scores import LinearScore
 from lfd_torch.setpolicy import in_c, support
-from trainers import (
+from lfd_torch.trainers import (
     Batch,
     BoostedRCALTrainer,
     ClassifTrainer,
@@ -22,7 +22,7 @@ from trainers import (
     RCALTrainer,
     SCIRLTrainer,
 )
-from trainers.csi import MLPHead, RidgeHead, TreeHead, csi_targets
+from lfd_torch.trainers.csi import MLPHead, RidgeHead, TreeHead, csi_targets
 
 
 def problem(seed: int, horizon: int = 20) -> tuple[Batch, object]:
@@ -92,7 +92,7 @@ def test_monte_carlo_feature_expectations_by_hand() -> None:
     gamma times the mean over its visited actions (the heuristic); unvisited states: 0."""
     from types import SimpleNamespace
 
-    from trainers.scirl import _MonteCarloTable
+    from lfd_torch.trainers.scirl import _MonteCarloTable
 
     d_e = SimpleNamespace(
         states=torch.tensor([0, 0, 1, 3, 3]), actions=torch.tensor([0, 0, 1, 0, 1])

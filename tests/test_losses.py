@@ -11,8 +11,8 @@ from lfd_torch.data import Transitions
 from lfd_torch.features import TabularFeatures
 from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.scores import LinearScore
+from lfd_torch.trainers import Batch, L1Sparsity, L2Reward, StateOnlyReward, implied_reward
 from tests.conftest import random_mdp
-from trainers import Batch, L1Sparsity, L2Reward, StateOnlyReward, implied_reward
 
 
 def test_large_margin_and_its_subgradient_by_hand() -> None:

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import torch
 
-from envs import make_garnet
 from lfd_torch.batch_rl import RewardFeatures, exact_feature_expectations, lstd_mu
 from lfd_torch.data import Transitions, uniform_policy
+from lfd_torch.envs import make_garnet
 from lfd_torch.features import StateActionFeatures, TabularFeatures
 from lfd_torch.mdp import TabularMDP, policy_evaluation, solve
 from lfd_torch.setpolicy import greedy_policy

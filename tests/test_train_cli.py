@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from envs import Garnet, make_garnet
 from lfd_torch import train
 from lfd_torch.data import FIELDS, Transitions, sample_env, sample_mdp
+from lfd_torch.envs import Garnet, make_garnet
 from lfd_torch.evaluation import normalized_error, normalized_error_of_reward
 from lfd_torch.features import TabularFeatures
 from lfd_torch.scores import LinearScore

@@ -7,15 +7,14 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from envs import make_garnet
 from lfd_torch.data import Transitions
+from lfd_torch.envs import make_garnet
 from lfd_torch.evaluation import normalized_error
 from lfd_torch.features import CoordinateFeatures, TabularFeatures
 from lfd_torch.losses import exact_bellman_l1, large_margin
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import LinearScore, MLPScore
-from tests.conftest import small_problem
-from trainers import (
+from lfd_torch.trainers import (
     Batch,
     ClassifTrainer,
     NormalizedSubgradient,
@@ -24,6 +23,7 @@ from trainers import (
     TreeTrainer,
     implied_reward,
 )
+from tests.conftest import small_problem
 
 
 def full_coverage(seed: int = 0) -> tuple[Batch, TabularMDP, object]:

@@ -31,8 +31,8 @@ import pytest
 import torch
 from torch import Tensor
 
-from envs import make_garnet
 from lfd_torch.data import Transitions, sample_mdp, uniform_policy
+from lfd_torch.envs import make_garnet
 from lfd_torch.evaluation import (
     expert_value,
     greedy_policy_of_reward,
@@ -42,16 +42,16 @@ from lfd_torch.evaluation import (
 from lfd_torch.features import CoordinateFeatures, StateActionFeatures, TabularFeatures
 from lfd_torch.logging import RunLogger
 from lfd_torch.mdp import TabularMDP
-from tests.test_solvers import N_PER_PAIR, exact_count_data
-from trainers.base import Batch, FitResult
-from trainers.mmp import MMPTrainer, expert_loss_table
-from trainers.mwal import MWALTrainer
-from trainers.proj import ProjTrainer
-from trainers.trajectory_matching import (
+from lfd_torch.trainers.base import Batch, FitResult
+from lfd_torch.trainers.mmp import MMPTrainer, expert_loss_table
+from lfd_torch.trainers.mwal import MWALTrainer
+from lfd_torch.trainers.proj import ProjTrainer
+from lfd_torch.trainers.trajectory_matching import (
     TrajectoryMatchingTrainer,
     expert_feature_expectations,
     make_reward_features,
 )
+from tests.test_solvers import N_PER_PAIR, exact_count_data
 
 ALGOS = {"proj": ProjTrainer, "mwal": MWALTrainer, "mmp": MMPTrainer}
 

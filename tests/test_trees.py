@@ -17,9 +17,9 @@ from sklearn.tree import DecisionTreeClassifier, DecisionTreeRegressor
 
 from lfd_torch.features import CoordinateFeatures
 from lfd_torch.scores import BoostedScore
+from lfd_torch.trainers import BoostedRCALTrainer, TreeScore, TreeTrainer
 from lfd_torch.trees import TensorTree
 from tests.conftest import small_problem
-from trainers import BoostedRCALTrainer, TreeScore, TreeTrainer
 
 
 def bits(x: np.ndarray | torch.Tensor) -> np.ndarray:

@@ -1,21 +1,27 @@
-"""Learners of lfd_torch, one algorithm a file over :class:`trainers.base.Trainer`."""
+"""Learners of lfd_torch, one algorithm a file over :class:`lfd_torch.trainers.base.Trainer`."""
 
-from trainers.base import Batch, FitResult, NormalizedSubgradient, Trainer, seed_everything
-from trainers.classif import ClassifTrainer
-from trainers.constraints import (
+from lfd_torch.trainers.base import (
+    Batch,
+    FitResult,
+    NormalizedSubgradient,
+    Trainer,
+    seed_everything,
+)
+from lfd_torch.trainers.classif import ClassifTrainer
+from lfd_torch.trainers.constraints import (
     L1Sparsity,
     L2Reward,
     RewardConstraint,
     StateOnlyReward,
     implied_reward,
 )
-from trainers.csi import CSITrainer, MLPHead, RegressionHead, RidgeHead, TreeHead
-from trainers.mmp import MMPTrainer
-from trainers.mwal import MWALTrainer
-from trainers.proj import ProjTrainer
-from trainers.rcal import BoostedRCALTrainer, RCALTrainer
-from trainers.scirl import SCIRLScore, SCIRLTrainer
-from trainers.tree import TreeScore, TreeTrainer
+from lfd_torch.trainers.csi import CSITrainer, MLPHead, RegressionHead, RidgeHead, TreeHead
+from lfd_torch.trainers.mmp import MMPTrainer
+from lfd_torch.trainers.mwal import MWALTrainer
+from lfd_torch.trainers.proj import ProjTrainer
+from lfd_torch.trainers.rcal import BoostedRCALTrainer, RCALTrainer
+from lfd_torch.trainers.scirl import SCIRLScore, SCIRLTrainer
+from lfd_torch.trainers.tree import TreeScore, TreeTrainer
 
 __all__ = [
     "Batch",

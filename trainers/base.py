@@ -7,7 +7,8 @@ early stopping and keeping the best iterate. An algorithm overrides at most thre
 - :meth:`Trainer.data_loss` -- the data term, e.g. the large-margin loss on D_CE;
 - :meth:`Trainer.finish` -- what to make of the final score function (a reward, for IRL).
 
-Reward constraints (:mod:`trainers.constraints`) are added to the data term with their weights.
+Reward constraints (:mod:`lfd_torch.trainers.constraints`) are added to the data term with their
+weights.
 An algorithm sees a :class:`~lfd_torch.mdp.TabularMDP` (or ``None`` when the dynamics are unknown)
 and :class:`~lfd_torch.data.Transitions`, never a Garnet.
 """
@@ -34,7 +35,7 @@ from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import ScoreFunction, greedy_policy_of_score
 
 if TYPE_CHECKING:
-    from trainers.constraints import RewardConstraint
+    from lfd_torch.trainers.constraints import RewardConstraint
 
 __all__ = [
     "Batch",

@@ -11,7 +11,7 @@ from torch import Tensor, nn
 
 from lfd_torch.losses import large_margin
 from lfd_torch.mdp import TabularMDP
-from trainers.base import Batch, Trainer
+from lfd_torch.trainers.base import Batch, Trainer
 
 __all__ = ["ClassifTrainer"]
 

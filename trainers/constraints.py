@@ -15,7 +15,7 @@ from torch import Tensor, nn
 
 from lfd_torch.losses import sampled_bellman_residual
 from lfd_torch.mdp import TabularMDP, j_star
-from trainers.base import Batch
+from lfd_torch.trainers.base import Batch
 
 __all__ = ["RewardConstraint", "implied_reward", "L1Sparsity", "L2Reward", "StateOnlyReward"]
 

@@ -22,7 +22,7 @@ from lfd_torch.features import StateActionFeatures, StateFeatures
 from lfd_torch.losses import sampled_bellman_residual
 from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.scores import BoostedScore, MLPScore, greedy_policy_of_score
-from trainers.base import Batch, FitResult, Trainer, seed_everything
+from lfd_torch.trainers.base import Batch, FitResult, Trainer, seed_everything
 
 __all__ = ["RegressionHead", "RidgeHead", "TreeHead", "MLPHead", "CSITrainer", "csi_targets"]
 
@@ -148,7 +148,7 @@ class CSITrainer(Trainer):
             sweep unit, SPEC section 8: "CSI reuses that score function"); ``score_trainer`` is
             then not run, and this fit's ``seconds`` do not include step 1 (``step1_seconds``
             in the metrics says what it cost).
-        **kwargs: the :class:`~trainers.base.Trainer` options (seed, device, logger, ...).
+        **kwargs: the :class:`~lfd_torch.trainers.base.Trainer` options (seed, device, logger, ...).
     """
 
     name = "csi"

@@ -21,7 +21,7 @@ import math
 import torch
 from torch import Tensor
 
-from trainers.trajectory_matching import Outcome, Problem, TrajectoryMatchingTrainer
+from lfd_torch.trainers.trajectory_matching import Outcome, Problem, TrajectoryMatchingTrainer
 
 __all__ = ["MMPTrainer", "expert_loss_table"]
 

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from lfd_torch.data import uniform_policy
-from trainers.trajectory_matching import Outcome, Problem, TrajectoryMatchingTrainer
+from lfd_torch.trainers.trajectory_matching import Outcome, Problem, TrajectoryMatchingTrainer
 
 __all__ = ["ProjTrainer"]
 

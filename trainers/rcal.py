@@ -3,8 +3,8 @@
 ``min_Q L(Q) + lambda ||J*Q||_{1, nu}``: large margin plus an L1 penalty on the reward the score
 function implies (Theorem 2), which uses the dynamics to prefer score functions that are optimal
 Q-functions of sparse rewards. With the model the penalty is the exact ``mean |J*Q|``; without it
-the sampled proxy over D_R (both in :class:`~trainers.constraints.L1Sparsity`). The criterion is
-not convex, so RCAL starts from the Classif solution (Section IV-C).
+the sampled proxy over D_R (both in :class:`~lfd_torch.trainers.constraints.L1Sparsity`). The
+criterion is not convex, so RCAL starts from the Classif solution (Section IV-C).
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ from torch import Tensor, nn
 from lfd_torch.features import StateFeatures
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import BoostedScore, ScoreFunction
-from trainers.base import Batch, FitResult, _improves
-from trainers.classif import ClassifTrainer
-from trainers.constraints import L1Sparsity, RewardConstraint
+from lfd_torch.trainers.base import Batch, FitResult, _improves
+from lfd_torch.trainers.classif import ClassifTrainer
+from lfd_torch.trainers.constraints import L1Sparsity, RewardConstraint
 
 __all__ = ["RCALTrainer", "BoostedRCALTrainer"]
 
@@ -38,7 +38,7 @@ class RCALTrainer(ClassifTrainer):
         warm_start: a Classif fit on the same data with the same settings (e.g. the Classif run
             of the same sweep unit): its score function is copied and the warm start is not
             rerun (this fit's ``seconds`` then leave it out).
-        **kwargs: the :class:`~trainers.base.Trainer` options.
+        **kwargs: the :class:`~lfd_torch.trainers.base.Trainer` options.
 
     With ``lam = 0`` and no extra constraint, RCAL's criterion is Classif's: the Classif solution
     it starts from is returned unchanged.

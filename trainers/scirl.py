@@ -20,7 +20,7 @@ from lfd_torch.features import StateActionFeatures, StateFeatures
 from lfd_torch.losses import large_margin
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import ScoreFunction, greedy_policy_of_score
-from trainers.base import Batch, FitResult, Trainer
+from lfd_torch.trainers.base import Batch, FitResult, Trainer
 
 __all__ = ["SCIRLTrainer", "SCIRLScore"]
 
@@ -67,7 +67,7 @@ class SCIRLTrainer(Trainer):
         mu: ``lstd`` (LSTD-mu on D_E, ridge ``lstd_ridge``) or ``mc`` (Monte-Carlo sums).
         reward_features: ``state`` (``xi = psi(s)``, SPEC default: R_E is state-only) or
             ``state-action`` (``xi = psi ⊗ e_a``).
-        **kwargs: the :class:`~trainers.base.Trainer` options (steps, optimizer, ...).
+        **kwargs: the :class:`~lfd_torch.trainers.base.Trainer` options (steps, optimizer, ...).
     """
 
     name = "scirl"

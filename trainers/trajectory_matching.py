@@ -31,7 +31,7 @@ from lfd_torch.data import Transitions
 from lfd_torch.features import StateActionFeatures, StateFeatures
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.solvers import ExactSolver, LSPISolver, Solver
-from trainers.base import Batch, FitResult, Trainer
+from lfd_torch.trainers.base import Batch, FitResult, Trainer
 
 __all__ = [
     "RewardFeatureKind",
@@ -143,7 +143,7 @@ class TrajectoryMatchingTrainer(Trainer):
         lspi_ridge: LSTDQ's ridge when the dynamics are unknown (SPEC: 1e-3 to 0.1).
         mu_ridge: LSTD-mu's ridge (expert and, off-policy, candidate policies; SPEC: 0.1).
         lspi_tol, lspi_max_iter: LSPI's stopping rule (SPEC: 1e-2, 30).
-        **kwargs: the :class:`~trainers.base.Trainer` options (seed, device, logger, ...).
+        **kwargs: the :class:`~lfd_torch.trainers.base.Trainer` options (seed, device, logger, ...).
     """
 
     name = "trajectory-matching"

@@ -14,8 +14,8 @@ from torch import Tensor, nn
 from lfd_torch.features import StateFeatures
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import ScoreFunction
+from lfd_torch.trainers.base import Batch, Trainer, as_numpy
 from lfd_torch.trees import TensorTree, tree_state
-from trainers.base import Batch, Trainer, as_numpy
 
 __all__ = ["TreeScore", "TreeTrainer"]
 

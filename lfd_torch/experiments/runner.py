@@ -126,7 +126,7 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
     """Every algorithm and H_E of ``sweep`` on Garnet ``unit.garnet``, data set ``unit.dataset``."""
     import torch
 
-    from envs import make_garnet
+    from lfd_torch.envs import make_garnet
     from lfd_torch.train import Evaluator, fit_problem, garnet_problem
 
     torch.set_num_threads(threads)
