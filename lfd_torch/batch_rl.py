@@ -116,7 +116,12 @@ class SampleSystem:
     """
 
     def __init__(
-        self, phi: StateActionFeatures, states: Tensor, actions: Tensor, next_states: Tensor
+        self,
+        phi: StateActionFeatures,
+        states: Tensor,
+        actions: Tensor,
+        next_states: Tensor,
+        terminated: Tensor | None = None,
     ) -> None:
         if len(states) == 0:
             raise ValueError("LSTD needs transitions (the data set is empty)")
@@ -147,8 +152,15 @@ class SampleSystem:
         )  # [A, k, k]
         n_u = len(uniq)
         self.aggregated = n_a * n_u < len(states)
+        # A terminal transition's successor has no value (SPEC section 10): its row of G_pi is
+        # zero, so it adds to F^T F and F^T Y but never to the next-state aggregates
+        self.live = None if terminated is None or not bool(terminated.any()) else ~terminated
         h = torch.zeros(n_a * n_u, k, dtype=torch.float64, device=dev)
-        h.index_add_(0, actions * n_u + inv, self.psi_s)
+        if self.live is None:
+            h.index_add_(0, actions * n_u + inv, self.psi_s)
+        else:
+            live = self.live
+            h.index_add_(0, (actions * n_u + inv)[live], self.psi_s[live])
         self.h = h.reshape(n_a, n_u, k)
         self._woodbury: dict[float, _Woodbury] = {}
         # index of restricted feature (j, a) in the full basis
@@ -181,7 +193,7 @@ class SampleSystem:
     @classmethod
     def of(cls, data: Transitions, phi: StateActionFeatures) -> SampleSystem:
         """The system of every transition of ``data``."""
-        return cls(phi, data.states, data.actions, data.next_states)
+        return cls(phi, data.states, data.actions, data.next_states, data.terminated)
 
     def ft(self, y: Tensor) -> Tensor:
         """``F^T Y`` on the active features, ``[n_active, *Y.shape[1:]]``."""
@@ -199,6 +211,8 @@ class SampleSystem:
             cross = torch.einsum("auj,um->jam", self.h, g_u)
         else:
             psi_next = self.psi_u[self.inv]
+            if self.live is not None:
+                psi_next = psi_next * self.live.unsqueeze(-1).to(psi_next.dtype)
             if not per_sample:
                 p = p[self.inv]
             g = (psi_next.unsqueeze(-1) * p.unsqueeze(-2)).flatten(-2)  # [N, k A]
@@ -302,14 +316,15 @@ def lstd_mu(
             return LinearFeatureExpectations(system.solve_low_rank(probs, y, gamma, ridge), phi)
         return LinearFeatureExpectations(system.solve(probs, system.ft(y), gamma, ridge), phi)
     nxt = data.next_actions()
-    keep = nxt.valid
+    # a terminal transition has no a' and needs none: its successor term is zero
+    keep = nxt.valid | data.terminated
     if not bool(keep.any()):
         raise ValueError(
             "on-policy LSTD-mu needs trajectories of at least two transitions "
             "(each pair (s, a), (s', a') comes from one trajectory)"
         )
     s, a, s2 = data.states[keep], data.actions[keep], data.next_states[keep]
-    system = SampleSystem(phi, s, a, s2)
+    system = SampleSystem(phi, s, a, s2, data.terminated[keep])
     probs = nn_one_hot(nxt.actions[keep], phi.n_actions)
     y = system.ft(xi(s, a))
     omega = system.solve(probs, y, gamma, ridge, per_sample=True)
@@ -475,6 +490,7 @@ def lstdq(
     pi))^T`` and ``b = sum phi(s,a) r`` (SPEC section 7); ``next_probs`` is pi at ``s'``."""
     f = phi(data.states, data.actions).to(torch.float64)
     phi_next = phi.expected(data.next_states, next_probs).to(torch.float64)
+    phi_next = torch.where(data.terminated.unsqueeze(-1), 0.0, phi_next)  # terminal: no value
     return _lstd_solve(f, phi_next, gamma, rewards.to(torch.float64), ridge)
 
 

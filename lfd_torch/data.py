@@ -1,16 +1,22 @@
-"""Transitions ``(s, a, s', trajectory id, step)``: sampling, validation, files (SPEC section 2).
+"""Transitions ``(s, a, s', trajectory id, step, terminated, truncated)``: sampling, validation,
+files (SPEC section 2; episodic tasks: SPEC section 10).
 
 D_E holds L_E trajectories of H_E transitions of pi_E, D_NE holds L_NE trajectories of H_NE
 transitions of the uniform policy, and D_R = D_E ∪ D_NE (``d_e + d_ne``). Every transition keeps
 its trajectory id and step index, because LSTD-mu needs the next action of the same trajectory and
 mu_E(rho) needs the start states.
 
+A transition whose ``terminated`` flag is set has no successor value: every sampled Bellman
+quantity uses ``Q(s, a) - gamma (1 - terminated) max_b Q(s', b)``. ``truncated`` (a time limit)
+is recorded but is not terminal. Garnet data never terminates.
+
 States are either integer indices (a :class:`~lfd_torch.mdp.TabularMDP` or a ``Discrete``
 observation space) or float observation vectors ``[N, obs_dim]`` (any other Gymnasium env).
 
-Files are ``.npz`` archives with exactly the arrays of :meth:`Transitions.as_numpy`. They are read
-with ``allow_pickle=False``: a data file can never run code, and one that holds pickled (object)
-arrays is refused with a :class:`DataError`.
+Files are ``.npz`` archives with the arrays of :meth:`Transitions.as_numpy`; ``terminated``
+and ``truncated`` are optional on reading (a file without them loads as never-terminating). They
+are read with ``allow_pickle=False``: a data file can never run code, and one that holds pickled
+(object) arrays is refused with a :class:`DataError`.
 """
 
 from __future__ import annotations
@@ -33,6 +39,8 @@ from lfd_torch.mdp import TabularMDP
 
 __all__ = [
     "FIELDS",
+    "FLAG_FIELDS",
+    "ALL_FIELDS",
     "DataError",
     "NextActions",
     "Transitions",
@@ -42,7 +50,12 @@ __all__ = [
 ]
 
 FIELDS: tuple[str, ...] = ("states", "actions", "next_states", "trajectory_ids", "steps")
-"""The arrays of a data set, in file order."""
+"""The arrays every data set has, in file order."""
+
+FLAG_FIELDS: tuple[str, ...] = ("terminated", "truncated")
+"""Optional bool arrays: all False when a file or a constructor call leaves them out."""
+
+ALL_FIELDS: tuple[str, ...] = FIELDS + FLAG_FIELDS
 
 _INDEX_FIELDS = ("actions", "trajectory_ids", "steps")
 
@@ -70,6 +83,9 @@ class Transitions:
         next_states: same dtype and shape as ``states``.
         trajectory_ids: int64 ``[N]``; transitions of one trajectory share an id.
         steps: int64 ``[N]`` the step index t >= 0 of the transition inside its trajectory.
+        terminated: bool ``[N]``: ``s'`` is terminal (no successor value). Default all False.
+        truncated: bool ``[N]``: the episode was cut after this transition by a time limit (not
+            terminal: ``s'`` keeps its value). Default all False.
 
     The constructor does not validate (it is also the cheap internal path); :meth:`from_numpy`,
     :meth:`load` and :meth:`concat` do, and :meth:`validate` can be called at any time.
@@ -80,6 +96,15 @@ class Transitions:
     next_states: Tensor
     trajectory_ids: Tensor
     steps: Tensor
+    terminated: Tensor | None = None  # type: ignore[assignment]  (filled in __post_init__)
+    truncated: Tensor | None = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        # frozen: the defaults are set once, here (never-terminating data, e.g. a Garnet's)
+        for name in FLAG_FIELDS:
+            if getattr(self, name) is None and isinstance(self.actions, Tensor):
+                flags = torch.zeros(self.actions.shape[:1], dtype=torch.bool, device=self.device)
+                object.__setattr__(self, name, flags)
 
     # ------------------------------------------------------------------ basics
     def __len__(self) -> int:
@@ -106,7 +131,17 @@ class Transitions:
         return self.states.device
 
     def to(self, device: torch.device | str) -> Transitions:
-        return Transitions(**{name: getattr(self, name).to(device) for name in FIELDS})
+        return Transitions(**{name: getattr(self, name).to(device) for name in ALL_FIELDS})
+
+    def select(self, index: Tensor) -> Transitions:
+        """The transitions at ``index`` (int64 positions or a bool mask), e.g. a minibatch.
+        Rows keep their trajectory ids and steps; not validated (the cheap internal path)."""
+        return Transitions(**{name: getattr(self, name)[index] for name in ALL_FIELDS})
+
+    @property
+    def has_terminals(self) -> bool:
+        """Whether any transition is terminal (then Bellman quantities mask its successor)."""
+        return bool(self.terminated.any())
 
     # -------------------------------------------------------------- validation
     def validate(self, n_states: int | None = None, n_actions: int | None = None) -> Transitions:
@@ -115,7 +150,7 @@ class Transitions:
         ``n_states`` / ``n_actions`` add the range checks ``0 <= s < n_states`` (integer states
         only) and ``0 <= a < n_actions``. Returns ``self`` so that it chains.
         """
-        arrays = {name: getattr(self, name) for name in FIELDS}
+        arrays = {name: getattr(self, name) for name in ALL_FIELDS}
         for name, t in arrays.items():
             if not isinstance(t, Tensor):
                 raise DataError(
@@ -188,10 +223,13 @@ class Transitions:
         next_states: Any,
         trajectory_ids: Any,
         steps: Any,
+        terminated: Any = None,
+        truncated: Any = None,
     ) -> Transitions:
         """Build and validate from array-likes; integer arrays become int64.
 
-        Called as ``Transitions.from_numpy(**arrays)`` with the keys of :meth:`as_numpy`.
+        Called as ``Transitions.from_numpy(**arrays)`` with the keys of :meth:`as_numpy`;
+        ``terminated`` / ``truncated`` (bool) may be left out: no transition is terminal.
         """
         given = dict(
             states=states,
@@ -199,12 +237,16 @@ class Transitions:
             next_states=next_states,
             trajectory_ids=trajectory_ids,
             steps=steps,
+            terminated=terminated,
+            truncated=truncated,
         )
-        return cls(**{name: _to_tensor(name, x) for name, x in given.items()}).validate()
+        return cls(
+            **{name: _to_tensor(name, x) for name, x in given.items() if x is not None}
+        ).validate()
 
     def as_numpy(self) -> dict[str, np.ndarray]:
-        """The five arrays, on the CPU, under the keys of :data:`FIELDS`."""
-        return {name: getattr(self, name).detach().cpu().numpy() for name in FIELDS}
+        """The seven arrays, on the CPU, under the keys of :data:`ALL_FIELDS`."""
+        return {name: getattr(self, name).detach().cpu().numpy() for name in ALL_FIELDS}
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write an ``.npz`` file atomically: a crash never leaves a half-written data set.
@@ -220,7 +262,9 @@ class Transitions:
     def load(cls, path: str | os.PathLike[str]) -> Transitions:
         """Read a file written by :meth:`save` (``allow_pickle=False``) and validate it.
 
-        Every problem with the file is a :class:`DataError`; extra arrays are ignored.
+        Every problem with the file is a :class:`DataError`; extra arrays are ignored. A file
+        without ``terminated`` / ``truncated`` (written before they existed, or by another tool)
+        loads as never-terminating.
         """
         path = Path(path)
         if not path.is_file():
@@ -238,7 +282,7 @@ class Transitions:
                         f"{str(path)!r} lacks the arrays {missing}; a data file needs exactly "
                         f"{list(FIELDS)} (found {sorted(npz.files)})"
                     )
-                arrays = {name: npz[name] for name in FIELDS}
+                arrays = {name: npz[name] for name in ALL_FIELDS if name in npz.files}
         except DataError:
             raise
         except ValueError as err:
@@ -283,13 +327,20 @@ class Transitions:
             next_id = int(ids.max()) + 1
             shifted.append(dataclasses.replace(p, trajectory_ids=ids))
         return Transitions(
-            **{name: torch.cat([getattr(p, name) for p in shifted]) for name in FIELDS}
+            **{name: torch.cat([getattr(p, name) for p in shifted]) for name in ALL_FIELDS}
         ).validate()
 
     def __add__(self, other: object) -> Transitions:
         if not isinstance(other, Transitions):
             return NotImplemented
         return self.concat(other)
+
+    def to_minari(self, dataset_id: str, **kwargs: Any) -> Any:
+        """Write a local Minari dataset (needs the ``minari`` extra); see
+        :func:`lfd_torch.minari_io.to_minari` for the options."""
+        from lfd_torch.minari_io import to_minari
+
+        return to_minari(self, dataset_id, **kwargs)
 
     # ----------------------------------------------------------- trajectories
     def trajectory_starts(self) -> Tensor:
@@ -323,7 +374,7 @@ class Transitions:
 
 
 def _check_dims(arrays: dict[str, Tensor]) -> None:
-    for name in _INDEX_FIELDS:
+    for name in (*_INDEX_FIELDS, *FLAG_FIELDS):
         if arrays[name].dim() != 1:
             raise DataError(
                 f"{name} must be 1-D [N], got shape {tuple(arrays[name].shape)}; "
@@ -349,6 +400,12 @@ def _check_dtypes(arrays: dict[str, Tensor]) -> None:
             raise DataError(
                 f"{name} must be int64 indices, got {arrays[name].dtype}; convert with .long() "
                 "(a float or bool array here usually means columns were mixed up)"
+            )
+    for name in FLAG_FIELDS:
+        if arrays[name].dtype != torch.bool:
+            raise DataError(
+                f"{name} must be a bool flag per transition, got {arrays[name].dtype}; convert "
+                "0/1 values with .astype(bool) (numpy) or .bool() (torch)"
             )
     s, ns = arrays["states"], arrays["next_states"]
     for name, t in (("states", s), ("next_states", ns)):
@@ -521,6 +578,8 @@ def sample_mdp(
         next_states=flat(next_states),
         trajectory_ids=flat(np.broadcast_to(rows, (horizon, n_trajectories))),
         steps=flat(np.broadcast_to(np.arange(horizon)[:, None], (horizon, n_trajectories))),
+        # no state of a TabularMDP is terminal; the horizon is a time limit
+        truncated=flat(np.broadcast_to(np.arange(horizon)[:, None] == horizon - 1, states.shape)),
     ).validate(n_s, n_a)
 
 
@@ -537,8 +596,9 @@ def sample_env(
     Each trajectory lasts ``horizon`` steps or stops earlier at termination or truncation.
     Observations are stored as int64 indices for a ``Discrete`` observation space, else as
     flattened float vectors (float32 when the env returns float32, float64 otherwise); a
-    ``Discrete(n, start)`` space is stored shifted to ``[0, n)``. The terminal flag is not kept:
-    the tabular algorithms treat every ``s'`` as a state.
+    ``Discrete(n, start)`` space is stored shifted to ``[0, n)``. Gymnasium's ``terminated`` and
+    ``truncated`` flags are kept per transition; stopping at ``horizon`` marks the last
+    transition truncated (a time limit, not a terminal state).
 
     Order of random draws: ``rng.integers(0, 2**31, size=n_trajectories)`` gives the reset seeds
     up front; the policy then draws from ``rng`` in rollout order (trajectory by trajectory,
@@ -557,7 +617,7 @@ def sample_env(
     encode = _observation_encoder(obs_space)
     gen = _as_rng(rng)
     seeds = gen.integers(0, 2**31, size=n_trajectories)
-    cols: dict[str, list[Any]] = {name: [] for name in FIELDS}
+    cols: dict[str, list[Any]] = {name: [] for name in ALL_FIELDS}
     for traj, seed in enumerate(seeds):
         obs, _ = env.reset(seed=int(seed))
         for t in range(horizon):
@@ -570,10 +630,13 @@ def sample_env(
             cols["next_states"].append(encode(next_obs))
             cols["trajectory_ids"].append(traj)
             cols["steps"].append(t)
+            cols["terminated"].append(bool(terminated))
+            cols["truncated"].append(bool(truncated) or (t == horizon - 1 and not terminated))
             obs = next_obs
             if terminated or truncated:
                 break
-    return Transitions.from_numpy(**{k: np.asarray(v) for k, v in cols.items()}).validate(
+    arrays = {k: np.asarray(v, dtype=bool if k in FLAG_FIELDS else None) for k, v in cols.items()}
+    return Transitions.from_numpy(**arrays).validate(
         n_actions=int(act_space.n)
     )
 

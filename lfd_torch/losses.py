@@ -35,14 +35,30 @@ def large_margin(scores: Tensor, actions: Tensor, margin: float = 1.0) -> Tensor
     return ((scores + l_mat).amax(-1) - chosen).mean()
 
 
-def sampled_bellman_residual(q_sa: Tensor, next_scores: Tensor, gamma: float | Tensor) -> Tensor:
-    """``r_j = Q(s_j, a_j) - gamma max_b Q(s'_j, b)`` per transition: the sampled ``J*Q``."""
-    return q_sa - gamma * next_scores.amax(-1)
+def sampled_bellman_residual(
+    q_sa: Tensor,
+    next_scores: Tensor,
+    gamma: float | Tensor,
+    terminated: Tensor | None = None,
+) -> Tensor:
+    """``r_j = Q(s_j, a_j) - gamma (1 - terminated_j) max_b Q(s'_j, b)`` per transition: the
+    sampled ``J*Q``. A terminal successor has no value (SPEC section 10); a time-limit
+    truncation is not terminal, so it is not passed here."""
+    next_value = next_scores.amax(-1)
+    if terminated is not None:
+        # where, not a product: non-terminal rows stay bit-identical to the unmasked formula
+        next_value = torch.where(terminated, torch.zeros_like(next_value), next_value)
+    return q_sa - gamma * next_value
 
 
-def sampled_bellman_l1(q_sa: Tensor, next_scores: Tensor, gamma: float | Tensor) -> Tensor:
-    """RCAL's proxy without the model: ``(1/N_R) sum_j |Q(s_j,a_j) - gamma max_b Q(s'_j,b)|``."""
-    return sampled_bellman_residual(q_sa, next_scores, gamma).abs().mean()
+def sampled_bellman_l1(
+    q_sa: Tensor,
+    next_scores: Tensor,
+    gamma: float | Tensor,
+    terminated: Tensor | None = None,
+) -> Tensor:
+    """RCAL's proxy without the model: ``(1/N_R) sum_j |r_j|`` with the sampled ``r_j`` above."""
+    return sampled_bellman_residual(q_sa, next_scores, gamma, terminated).abs().mean()
 
 
 def exact_bellman_l1(mdp: TabularMDP, q_table: Tensor) -> Tensor:

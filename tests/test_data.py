@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lfd_torch.data import (
+    ALL_FIELDS,
     FIELDS,
     DataError,
     Transitions,
@@ -66,7 +67,7 @@ def float_transitions(n: int = 6, dim: int = 3, dtype: Any = np.float32) -> Tran
 
 
 def assert_same(a: Transitions, b: Transitions) -> None:
-    for name in FIELDS:
+    for name in ALL_FIELDS:
         x, y = getattr(a, name), getattr(b, name)
         assert x.dtype == y.dtype, name
         assert torch.equal(x, y), name
@@ -188,7 +189,7 @@ def test_save_load_round_trip(tmp_path: Path, kind: str) -> None:
     data.save(path)  # overwriting is fine
     assert_same(Transitions.load(path), data)
     assert [p.name for p in tmp_path.iterdir()] == ["d.npz"]  # no temporary file left behind
-    assert set(np.load(path).files) == set(FIELDS)
+    assert set(np.load(path).files) == set(ALL_FIELDS)
 
 
 class _Payload:
@@ -337,7 +338,7 @@ def test_to_and_repr() -> None:
     data = Transitions.from_numpy(**hand_transitions())
     assert_same(data.to("cpu"), data)
     assert "n=5" in repr(data) and "trajectories=2" in repr(data)
-    assert set(data.as_numpy()) == set(FIELDS)
+    assert set(data.as_numpy()) == set(ALL_FIELDS)
 
 
 # --------------------------------------------------------------------------- sample_env

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from lfd_torch import train
-from lfd_torch.data import FIELDS, Transitions, sample_env, sample_mdp
+from lfd_torch.data import ALL_FIELDS, Transitions, sample_env, sample_mdp
 from lfd_torch.envs import Garnet, make_garnet
 from lfd_torch.evaluation import normalized_error, normalized_error_of_reward
 from lfd_torch.features import TabularFeatures
@@ -116,12 +116,12 @@ def test_own_demonstrations_on_a_garnet(tmp_path: Path, capsys: pytest.CaptureFi
     problem = train.make_problem(train.parse_config(["--demos", str(demos), *FAST]))
     given = Transitions.load(demos)
     assert len(problem.expert) == 3 * 10
-    for name in FIELDS:
+    for name in ALL_FIELDS:
         assert torch.equal(getattr(problem.expert, name), getattr(given, name)), name
     # D_R = D_E followed by L_NE = 50 random trajectories of H_NE = 5 (the default) transitions
     n_e, n_ne = len(given), 50 * 5
     assert len(problem.transitions) == n_e + n_ne
-    for name in FIELDS:
+    for name in ALL_FIELDS:
         assert torch.equal(getattr(problem.transitions, name)[:n_e], getattr(given, name)), name
     nonexpert_ids = problem.transitions.trajectory_ids[n_e:]
     assert torch.unique(nonexpert_ids).numel() == 50

@@ -43,6 +43,9 @@ __all__ = [
     "NormalizedSubgradient",
     "Trainer",
     "default_lr",
+    "optim_defaults",
+    "LINEAR_DEFAULTS",
+    "NEURAL_DEFAULTS",
     "seed_everything",
 ]
 
@@ -67,6 +70,31 @@ def default_lr(optimizer: str) -> float:
 
 
 @dataclass(frozen=True)
+class OptimDefaults:
+    """What a trainer uses for the options it is not given, chosen by its score function."""
+
+    optimizer: OptimizerName
+    steps: int
+
+
+LINEAR_DEFAULTS = OptimDefaults("subgradient", 300)
+"""Linear scores (and every non-neural one): the authors' normalised subgradient, 300 steps,
+which reproduces the paper's numbers."""
+
+NEURAL_DEFAULTS = OptimDefaults("adam", 300)
+"""MLP Q-networks: Adam (lr 1e-2), 300 full-batch steps; measured on the control-task benchmark
+(docs/benchmarks.md)."""
+
+
+def optim_defaults(score: nn.Module | None) -> OptimDefaults:
+    """:data:`NEURAL_DEFAULTS` for an :class:`~lfd_torch.scores.MLPScore`, else
+    :data:`LINEAR_DEFAULTS`."""
+    from lfd_torch.scores import MLPScore
+
+    return NEURAL_DEFAULTS if isinstance(score, MLPScore) else LINEAR_DEFAULTS
+
+
+@dataclass(frozen=True)
 class Batch:
     """What an algorithm learns from.
 
@@ -87,6 +115,21 @@ class Batch:
             self.n_actions,
             self.gamma,
             self.n_states,
+        )
+
+    def sample(self, size: int, generator: torch.Generator) -> Batch:
+        """A minibatch: ``size`` expert pairs and ``size`` transitions of D_R, each drawn
+        uniformly with replacement (all of a set when it is no larger than ``size``)."""
+
+        def draw(data: Transitions) -> Transitions:
+            n = len(data)
+            if n <= size:
+                return data
+            index = torch.randint(n, (size,), generator=generator)
+            return data.select(index.to(data.device))
+
+        return Batch(
+            draw(self.expert), draw(self.transitions), self.n_actions, self.gamma, self.n_states
         )
 
 
@@ -137,9 +180,13 @@ class Trainer:
         score: the score function to train (a :class:`~lfd_torch.scores.ScoreFunction`); an
             algorithm may build its own in :meth:`build_score` instead.
         constraints: ``(constraint, weight)`` pairs added to the data term.
-        steps: optimisation steps (full batch).
+        steps: optimisation steps (default by score function, :func:`optim_defaults`: 300).
         optimizer: ``subgradient`` (the authors' normalised schedule; ``lr`` scales it, default
-            3) or ``adam`` (``lr`` default 1e-2).
+            3) or ``adam`` (``lr`` default 1e-2). Default by score function: ``adam`` for an
+            MLP Q-network, ``subgradient`` otherwise.
+        batch_size: minibatch size: each step draws this many expert pairs and this many D_R
+            transitions with replacement (:meth:`Batch.sample`). None: full batch. With
+            minibatches the last iterate is kept (a minibatch objective cannot rank iterates).
         margin: the large-margin ``l`` (SPEC: 1).
         patience: stop when the objective has not improved for this many steps (off: None).
         seed: seeds torch (and the algorithm's own generators).
@@ -158,9 +205,10 @@ class Trainer:
         *,
         score: ScoreFunction | None = None,
         constraints: Sequence[tuple[RewardConstraint, float]] = (),
-        steps: int = 300,
-        optimizer: OptimizerName = "subgradient",
+        steps: int | None = None,
+        optimizer: OptimizerName | None = None,
         lr: float | None = None,
+        batch_size: int | None = None,
         margin: float = 1.0,
         patience: int | None = None,
         seed: int = 0,
@@ -170,18 +218,29 @@ class Trainer:
         eval_every: int = 50,
         log_every: int = 10,
     ) -> None:
+        defaults = optim_defaults(score)
+        steps = defaults.steps if steps is None else steps
+        optimizer = defaults.optimizer if optimizer is None else optimizer
         if steps < 0:
             raise ValueError(f"steps must be >= 0, got {steps}")
         if optimizer not in ("subgradient", "adam"):
             raise ValueError(f"optimizer must be 'subgradient' or 'adam', got {optimizer!r}")
+        if batch_size is not None and batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1 (or None: full batch), got {batch_size}")
+        if batch_size is not None and patience is not None:
+            raise ValueError(
+                "patience needs full-batch training (a minibatch objective cannot tell whether "
+                "an iterate improved); pass batch_size=None or patience=None"
+            )
         for item in constraints:
             if not (isinstance(item, tuple) and len(item) == 2):
                 raise TypeError("constraints must be (RewardConstraint, weight) pairs")
         self.score = score
         self.constraints = list(constraints)
         self.steps = steps
-        self.optimizer = optimizer
+        self.optimizer: OptimizerName = optimizer
         self.lr = lr
+        self.batch_size = batch_size
         self.margin = margin
         self.patience = patience
         self.seed = seed
@@ -258,7 +317,7 @@ class Trainer:
                 self._optimise(score, params, batch, mdp, evaluate, history, self.log_offset)
         result = self.finish(score, batch, mdp)
         result.history = history + result.history
-        if batch.n_states and result.score is not None:
+        if result.score is not None:
             with torch.no_grad():
                 scores = result.score(batch.expert.states)
             result.metrics["train_accuracy"] = expected_accuracy(scores, batch.expert.actions)
@@ -302,9 +361,11 @@ class Trainer:
         best_loss, best_state, since_best = math.inf, _snapshot(score), 0
         show = self.progress if self.progress is not None else sys.stderr.isatty()
         bar = tqdm(range(self.steps), desc=self.name, disable=not show, leave=False)
+        minibatches = self.batch_size is not None
         for t in bar:
             opt.zero_grad(set_to_none=True)
-            total, data, constraint = self.objective(score, batch, mdp)
+            step_batch = batch.sample(self.batch_size, self.generator) if minibatches else batch
+            total, data, constraint = self.objective(score, step_batch, mdp)
             if not torch.isfinite(total):
                 raise FloatingPointError(
                     f"{self.name}: the objective became {total.item()} at step {t}; "
@@ -313,7 +374,9 @@ class Trainer:
             total.backward()
             value = total.item()
             # the objective at the current iterate is known before the step: keep the best
-            if _improves(value, best_loss):
+            if minibatches:
+                pass  # the last iterate is kept
+            elif _improves(value, best_loss):
                 best_loss, best_state, since_best = value, _snapshot(score), 0
             else:
                 since_best += 1
@@ -352,12 +415,14 @@ class Trainer:
             opt.step()
         else:
             # the iterate after the last step has not been scored yet
-            with torch.no_grad():
-                value = self.objective(score, batch, mdp)[0].item()
-            if _improves(value, best_loss):
-                best_loss, best_state = value, _snapshot(score)
+            if not minibatches:
+                with torch.no_grad():
+                    value = self.objective(score, batch, mdp)[0].item()
+                if _improves(value, best_loss):
+                    best_loss, best_state = value, _snapshot(score)
         bar.close()
-        score.load_state_dict(best_state)
+        if not minibatches:
+            score.load_state_dict(best_state)
 
 
 def _snapshot(module: nn.Module) -> dict[str, Any]:

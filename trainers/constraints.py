@@ -2,8 +2,9 @@
 
 A constraint looks at the reward a score function implies, ``R = J*Q`` (Theorem 2), and returns a
 scalar penalty. With the model it uses the exact ``J*Q`` over all (s, a); without it, the sampled
-``r_j = Q(s_j, a_j) - gamma max_b Q(s'_j, b)`` over the transitions D_R. RCAL is "large margin +
-:class:`L1Sparsity`". Add a constraint by subclassing :class:`RewardConstraint`: one method.
+``r_j = Q(s_j, a_j) - gamma (1 - terminated_j) max_b Q(s'_j, b)`` over the transitions D_R.
+RCAL is "large margin + :class:`L1Sparsity`". Add a constraint by subclassing
+:class:`RewardConstraint`: one method.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ def implied_reward(score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Te
         return j_star(mdp, score.table(mdp.n_states))
     d_r = batch.transitions
     q_sa = score(d_r.states).gather(-1, d_r.actions.unsqueeze(-1)).squeeze(-1)
-    return sampled_bellman_residual(q_sa, score(d_r.next_states), batch.gamma)
+    return sampled_bellman_residual(q_sa, score(d_r.next_states), batch.gamma, d_r.terminated)
 
 
 class RewardConstraint(ABC):

@@ -113,13 +113,16 @@ def csi_targets(
 ) -> tuple[Tensor, Tensor, Tensor]:
     """The regression set of CSI's step 2: ``(states, actions, targets)``.
 
-    ``r_j = Q(s_j, a_j) - gamma max_b Q(s'_j, b)`` on D_R, and with ``heuristic`` the samples
-    ``((s_i, a), r_min - 1)`` for every expert sample i and every ``a != a_i``.
+    ``r_j = Q(s_j, a_j) - gamma (1 - terminated_j) max_b Q(s'_j, b)`` on D_R, and with
+    ``heuristic`` the samples ``((s_i, a), r_min - 1)`` for every expert sample i and every
+    ``a != a_i``.
     """
     d_r = batch.transitions
     with torch.no_grad():
         q_sa = score(d_r.states).gather(-1, d_r.actions.unsqueeze(-1)).squeeze(-1)
-        r = sampled_bellman_residual(q_sa, score(d_r.next_states), batch.gamma).to(torch.float64)
+        r = sampled_bellman_residual(
+            q_sa, score(d_r.next_states), batch.gamma, d_r.terminated
+        ).to(torch.float64)
     states, actions, targets = d_r.states, d_r.actions, r
     if heuristic:
         d_e, n_a = batch.expert, batch.n_actions

@@ -76,6 +76,7 @@ class RCALTrainer(ClassifTrainer):
             steps=self.classif_steps,
             optimizer=self.optimizer,  # type: ignore[arg-type]
             lr=self.lr,
+            batch_size=self.batch_size,
             margin=self.margin,
             patience=self.patience,
             seed=self.seed,
@@ -141,6 +142,11 @@ class BoostedRCALTrainer(ClassifTrainer):
             steps=steps,
             **kwargs,  # type: ignore[arg-type]
         )
+        if self.batch_size is not None:
+            raise ValueError(
+                "boosted RCAL fits each tree on all its points; batch_size applies to gradient "
+                "trainers only, pass batch_size=None"
+            )
         self.features = features
         self.lam = lam
         self.classif_steps = steps if classif_steps is None else classif_steps

@@ -82,6 +82,11 @@ class SCIRLTrainer(Trainer):
         **kwargs: object,
     ) -> None:
         super().__init__(**kwargs)  # type: ignore[arg-type]
+        if self.batch_size is not None:
+            raise ValueError(
+                "SCIRL trains full batch (its classifier features are computed once for all of "
+                "D_E); pass batch_size=None"
+            )
         if mu not in ("lstd", "mc"):
             raise ValueError(f"mu must be 'lstd' or 'mc', got {mu!r}")
         if reward_features not in ("state", "state-action"):
