@@ -148,11 +148,45 @@ class CoordinateFeatures(StateFeatures):
 
 
 class ObservationFeatures(StateFeatures):
-    """``psi(x) = x`` for observation vectors ``[N, dim]`` of an env without a tabular model."""
+    """``psi(x) = (x - shift) / scale`` for observation vectors ``[N, dim]`` of an env without a
+    tabular model (``shift`` 0 and ``scale`` 1 unless given; :meth:`standardized` fits them).
 
-    def __init__(self, dim: int, *, dtype: torch.dtype = torch.float64) -> None:
+    ``shift`` and ``scale`` are buffers: they are saved in the score function's state dict, so
+    a reloaded Q-network sees its inputs as it was trained on them.
+    """
+
+    def __init__(
+        self,
+        dim: int,
+        *,
+        dtype: torch.dtype = torch.float64,
+        shift: Tensor | None = None,
+        scale: Tensor | None = None,
+    ) -> None:
         super().__init__()
         self.dim, self.n_states, self.dtype = int(dim), None, dtype
+        shift = torch.zeros(self.dim) if shift is None else torch.as_tensor(shift).reshape(-1)
+        scale = torch.ones(self.dim) if scale is None else torch.as_tensor(scale).reshape(-1)
+        if shift.shape != (self.dim,) or scale.shape != (self.dim,):
+            raise ValueError(f"shift and scale must have {self.dim} entries")
+        if not bool(torch.isfinite(shift).all() and torch.isfinite(scale).all()) or bool(
+            (scale <= 0).any()
+        ):
+            raise ValueError("shift must be finite and scale finite and > 0")
+        self.register_buffer("shift", shift.to(torch.float64))
+        self.register_buffer("scale", scale.to(torch.float64))
+
+    @classmethod
+    def standardized(
+        cls, observations: Tensor, *, dtype: torch.dtype = torch.float64, floor: float = 1e-6
+    ) -> ObservationFeatures:
+        """Features that map ``observations`` ``[N, dim]`` to zero mean and unit std per
+        coordinate (a constant coordinate keeps scale 1, so it is only shifted)."""
+        x = observations.to(torch.float64)
+        std = x.std(0, unbiased=False)
+        return cls(
+            x.shape[1], dtype=dtype, shift=x.mean(0), scale=torch.where(std > floor, std, 1.0)
+        )
 
     def forward(self, states: Tensor) -> Tensor:
         if not states.dtype.is_floating_point or states.shape[-1] != self.dim:
@@ -160,7 +194,7 @@ class ObservationFeatures(StateFeatures):
                 f"ObservationFeatures expects float observations [N, {self.dim}], "
                 f"got {states.dtype} {tuple(states.shape)}"
             )
-        return states.to(self.dtype)
+        return ((states.to(torch.float64) - self.shift) / self.scale).to(self.dtype)
 
 
 class StateActionFeatures(nn.Module):

@@ -74,6 +74,9 @@ class TrainConfig:
     )
     hidden: str = _f("64,64", "MLP hidden widths, comma separated")
     known_dynamics: bool = _f(True, "the learner sees the model (else only samples D_NE)")
+    normalize_obs: bool = _f(
+        False, "standardise vector observations with D_R's mean and std (continuous envs)"
+    )
     expert_trajectories: int = _f(5, "L_E: expert trajectories")
     expert_horizon: int = _f(50, "H_E: transitions per expert trajectory")
     nonexpert_trajectories: int = _f(200, "L_NE: random-policy trajectories")
@@ -95,16 +98,44 @@ class TrainConfig:
     boost_depth: int = _f(6, "max depth of each regression tree of boosted RCAL")
     solver_iterations: int = _f(10, "MDP solves of Proj, MWAL and MMP (paper: 10)")
     lspi_ridge: float = _f(1e-2, "ridge of LSPI, the solver of Proj/MWAL/MMP without the model")
-    steps: int = _f(300, "optimisation steps")
-    optimizer: str = _f("subgradient", "optimiser", choices=("subgradient", "adam"))
+    steps: int | None = _f(
+        None, "optimisation steps (default: 300 for linear scores, 300 for --score mlp)"
+    )
+    optimizer: str | None = _f(
+        None,
+        "optimiser (default: subgradient, the authors' normalised schedule, for linear scores; "
+        "adam for --score mlp)",
+        choices=("subgradient", "adam"),
+    )
     lr: float | None = _f(None, "step scale (subgradient: 3) or learning rate (adam: 1e-2)")
+    batch_size: int | None = _f(
+        None,
+        "minibatch size for gradient learners: each step draws this many expert pairs and D_R "
+        "transitions (default: full batch)",
+    )
     patience: int | None = _f(None, "early stopping after this many steps without progress")
     seed: int = _f(0, "seed of the data sets and of training")
     device: str = _f("cpu", "torch device (cpu, cuda, cuda:1, ...)")
     out: str | None = _f(None, "run directory (default runs/{env}__{algo}__{seed}__{time})")
     logdir: str | None = _f(None, "TensorBoard directory (default: the run directory)")
-    demos: str | None = _f(None, "expert demonstrations, a Transitions .npz file")
+    demos: str | None = _f(
+        None,
+        "expert demonstrations D_E: a Transitions .npz file, or a local Minari dataset id/path",
+    )
+    nonexpert_demos: str | None = _f(
+        None,
+        "non-expert transitions D_NE (.npz or Minari) instead of sampling --nonexpert-trajectories "
+        "random-policy episodes",
+    )
     eval_episodes: int = _f(20, "rollouts to score a policy when the env has no model")
+    eval_seed: int | None = _f(
+        None, "reset seed of the first evaluation episode (default: 1,000,000 + --seed)"
+    )
+    expert_return: float | None = _f(
+        None,
+        "the expert's mean return, for the normalised score (default: the reference table of "
+        "lfd_torch.envs.reference for its tasks)",
+    )
     no_progress: bool = _f(False, "hide the progress bar")
 
 
@@ -197,13 +228,43 @@ def garnet_problem(
     )
 
 
-def _load_demos(path: str, n_states: int | None, n_actions: int) -> Transitions:
-    if not os.path.isfile(path):
-        raise UsageError(f"--demos {path}: no such file")
+def load_demos(
+    path: str,
+    n_states: int | None,
+    n_actions: int,
+    obs_dim: int | None = None,
+    flag: str = "--demos",
+) -> Transitions:
+    """Demonstrations from a Transitions ``.npz`` file or a local Minari dataset (id or
+    directory), checked against the env's spaces; every problem is one :class:`UsageError`."""
     try:
-        return Transitions.load(path).validate(n_states=n_states, n_actions=n_actions)
-    except DataError as err:
-        raise UsageError(f"--demos {path}: {err}") from err
+        if os.path.isfile(path) or path.endswith(".npz"):
+            if not os.path.isfile(path):
+                raise UsageError(f"{flag} {path}: no such file")
+            data = Transitions.load(path)
+        else:
+            from lfd_torch.minari_io import load_minari
+
+            data = load_minari(path)
+        data.validate(n_states=n_states, n_actions=n_actions)
+    except (DataError, ImportError) as err:
+        raise UsageError(f"{flag} {path}: {err}") from err
+    if obs_dim is not None:
+        if data.is_tabular:
+            raise UsageError(
+                f"{flag} {path}: integer states, but the env observes vectors of {obs_dim} "
+                "floats; record the observations, not state indices"
+            )
+        if data.states.shape[1] != obs_dim:
+            raise UsageError(
+                f"{flag} {path}: observations have {data.states.shape[1]} values, the env's have "
+                f"{obs_dim}; were these demonstrations recorded on another env?"
+            )
+    return data
+
+
+def _load_demos(path: str, n_states: int | None, n_actions: int) -> Transitions:
+    return load_demos(path, n_states, n_actions)
 
 
 def _env_problem(cfg: TrainConfig) -> Problem:
@@ -212,7 +273,9 @@ def _env_problem(cfg: TrainConfig) -> Problem:
     import lfd_torch.envs  # noqa: F401  (registers lfd/ ids)
 
     if cfg.demos is None:
-        raise UsageError(f"--env {cfg.env} needs --demos FILE.npz (expert Transitions)")
+        raise UsageError(
+            f"--env {cfg.env} needs --demos FILE.npz or a Minari dataset (expert Transitions)"
+        )
     try:
         kwargs = json.loads(cfg.env_kwargs) if cfg.env_kwargs.strip() else {}
     except json.JSONDecodeError as err:
@@ -228,20 +291,51 @@ def _env_problem(cfg: TrainConfig) -> Problem:
     obs = env.observation_space
     n_states = int(obs.n) if isinstance(obs, gym.spaces.Discrete) else None
     n_actions = int(env.action_space.n)
-    expert = _load_demos(cfg.demos, n_states, n_actions)
-    if n_states is None and expert.is_tabular:
-        raise UsageError(f"--demos: integer states, but {cfg.env} observes {obs}")
+    obs_dim = None if n_states is not None else int(np.prod(obs.shape))
+    expert = load_demos(cfg.demos, n_states, n_actions, obs_dim)
+    nonexpert = _env_nonexpert(cfg, env, n_states, n_actions, obs_dim)
+    if nonexpert is not None and nonexpert.states.dtype != expert.states.dtype:
+        nonexpert = dataclasses.replace(
+            nonexpert,
+            states=nonexpert.states.to(expert.states.dtype),
+            next_states=nonexpert.next_states.to(expert.states.dtype),
+        )
     model = getattr(env.unwrapped, "mdp", None)
     return Problem(
         expert=expert,
-        transitions=expert,
+        transitions=expert + nonexpert if nonexpert is not None else expert,
         n_actions=n_actions,
         gamma=cfg.gamma,
         n_states=n_states,
         mdp=model if isinstance(model, TabularMDP) else None,
         coords=getattr(env.unwrapped, "coords", None),
         env=env,
-        obs_dim=None if n_states is not None else int(np.prod(obs.shape)),
+        obs_dim=obs_dim,
+    )
+
+
+def _env_nonexpert(
+    cfg: TrainConfig, env: Any, n_states: int | None, n_actions: int, obs_dim: int | None
+) -> Transitions | None:
+    """D_NE on an env (SPEC section 10): ``--nonexpert-demos``, else L_NE episodes of at most
+    H_NE steps of the uniform random policy from the env's reset distribution (none when
+    L_NE = 0). Seeded by ``--seed``, so the same run draws the same D_NE."""
+    if cfg.nonexpert_demos is not None:
+        return load_demos(cfg.nonexpert_demos, n_states, n_actions, obs_dim, "--nonexpert-demos")
+    if cfg.nonexpert_trajectories == 0:
+        return None
+    from lfd_torch.data import sample_env
+
+    def uniform(obs: Any, rng: np.random.Generator) -> int:
+        return int(env.action_space.start) + int(rng.integers(n_actions))
+
+    rng = np.random.default_rng([cfg.seed, 1])  # a stream of its own, apart from training
+    return sample_env(
+        env,
+        uniform,
+        n_trajectories=cfg.nonexpert_trajectories,
+        horizon=cfg.nonexpert_horizon,
+        rng=rng,
     )
 
 
@@ -253,6 +347,9 @@ def make_problem(cfg: TrainConfig) -> Problem:
 def make_features(cfg: TrainConfig, problem: Problem) -> StateFeatures:
     """The run's basis: one-hot, RBF or raw coordinates over states; raw observations otherwise."""
     if problem.obs_dim is not None:
+        if cfg.normalize_obs:
+            d_r = problem.transitions
+            return ObservationFeatures.standardized(torch.cat([d_r.states, d_r.next_states]))
         return ObservationFeatures(problem.obs_dim)
     if cfg.features == "tabular":
         assert problem.n_states is not None
@@ -301,10 +398,12 @@ def make_trainer(
         "logger": logger,
         "progress": False if cfg.no_progress else None,
     }
+    optimizer, steps, lr = resolved_optim(cfg)
     optim: dict[str, Any] = {
-        "steps": cfg.steps,
-        "optimizer": cfg.optimizer,
-        "lr": cfg.lr,
+        "steps": steps,
+        "optimizer": optimizer,
+        "lr": lr,
+        "batch_size": cfg.batch_size,
         "patience": cfg.patience,
     }
     if cfg.algo == "tree":
@@ -333,7 +432,7 @@ def make_trainer(
             return T.BoostedRCALTrainer(
                 features=_tree_input(problem),
                 lam=cfg.lam if kind == "rcal" else 0.0,
-                steps=cfg.steps,
+                steps=steps,
                 max_depth=cfg.boost_depth,
                 **common,
             )
@@ -379,18 +478,55 @@ class Evaluator:
         return float(normalized_error_of_reward(self.mdp, r, v_expert=self.v_expert))
 
 
-def rollout_returns(env: Any, act: Callable[[Any], int], episodes: int, seed: int) -> np.ndarray:
-    """Discounted-free episode returns of ``act`` in ``env``, seeds ``seed..seed+episodes-1``."""
+def rollout_returns(
+    env: Any, act: Callable[[Any], int], episodes: int, seed: int, max_steps: int = 100_000
+) -> np.ndarray:
+    """Undiscounted episode returns of ``act`` in ``env``, reset seeds ``seed .. seed +
+    episodes - 1``. An episode that neither terminates nor truncates stops after ``max_steps``
+    (an env without a time limit would otherwise never end)."""
     out = []
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
-        total, done = 0.0, False
-        while not done:
+        total, done, t = 0.0, False, 0
+        while not done and t < max_steps:
             obs, reward, terminated, truncated, _ = env.step(act(obs))
             total += float(reward)
-            done = terminated or truncated
+            done, t = terminated or truncated, t + 1
         out.append(total)
-    return np.asarray(out)
+    return np.asarray(out, dtype=np.float64)
+
+
+def random_returns(env: Any, episodes: int, seed: int) -> np.ndarray:
+    """The uniform random policy's returns on the same evaluation seeds (its own action RNG)."""
+    rng = np.random.default_rng(seed)
+    n, start = int(env.action_space.n), int(env.action_space.start)
+    return rollout_returns(env, lambda obs: start + int(rng.integers(n)), episodes, seed)
+
+
+def score_policy(
+    cfg: TrainConfig, problem: Problem, act: Callable[[Any], int]
+) -> tuple[dict[str, float], np.ndarray]:
+    """Returns of ``act`` over ``--eval-episodes`` held-out seeds, with the normalised score
+    ``(R - R_random) / (R_expert - R_random)`` when the expert's return is known (SPEC
+    section 10). ``(metrics, per-episode returns)``."""
+    from lfd_torch.envs.reference import expert_return
+
+    seed = eval_seed(cfg)
+    returns = rollout_returns(problem.env, act, cfg.eval_episodes, seed)
+    rand = random_returns(problem.env, cfg.eval_episodes, seed)
+    metrics = {
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "random_return_mean": float(rand.mean()),
+    }
+    r_expert = cfg.expert_return if cfg.expert_return is not None else expert_return(cfg.env)
+    if r_expert is not None:
+        metrics["expert_return_mean"] = float(r_expert)
+        if r_expert != metrics["random_return_mean"]:
+            metrics["normalized_score"] = (metrics["return_mean"] - float(rand.mean())) / (
+                float(r_expert) - float(rand.mean())
+            )
+    return metrics, returns
 
 
 # ------------------------------------------------------------------------------------ run dir
@@ -414,7 +550,8 @@ def fit_problem(
 
     ``T`` is the criterion of the policy (IL) or of the re-optimised reward (IRL, with
     ``T_policy`` / ``T_mixture`` for the policies they also output); without a model, rollout
-    returns. The experiment runner calls this once per algorithm on one shared problem.
+    returns on held-out seeds (``eval_returns``: the per-episode list). The experiment runner
+    calls this once per algorithm on one shared problem.
     """
     logger = logger or RunLogger(None)
     trainer = make_trainer(cfg, problem, logger, step1=step1)
@@ -451,8 +588,8 @@ def fit_problem(
             with torch.no_grad():
                 return int(score(x).argmax(-1))
 
-        returns = rollout_returns(problem.env, act, cfg.eval_episodes, cfg.seed)
-        metrics.update(return_mean=float(returns.mean()), return_std=float(returns.std()))
+        scored, returns = score_policy(cfg, problem, act)
+        metrics.update(scored, eval_returns=returns.tolist())
     return result, metrics
 
 
@@ -464,33 +601,83 @@ def csi_head(cfg: TrainConfig, problem: Problem) -> str:
     return "exact" if cfg.known_dynamics and problem.mdp is not None else "ridge"
 
 
+def resolved_optim(cfg: TrainConfig) -> tuple[str, int, float]:
+    """``(optimizer, steps, lr)`` of the run: the flags, else the defaults of its score function
+    (:func:`lfd_torch.trainers.base.optim_defaults`: Adam for ``--score mlp``, the authors'
+    normalised subgradient otherwise)."""
+    from lfd_torch.trainers.base import LINEAR_DEFAULTS, NEURAL_DEFAULTS, default_lr
+
+    defaults = NEURAL_DEFAULTS if cfg.score == "mlp" else LINEAR_DEFAULTS
+    optimizer = cfg.optimizer or defaults.optimizer
+    steps = defaults.steps if cfg.steps is None else cfg.steps
+    return optimizer, steps, default_lr(optimizer) if cfg.lr is None else cfg.lr
+
+
+def eval_seed(cfg: TrainConfig) -> int:
+    """The reset seed of the first evaluation episode: ``--eval-seed``, else 1,000,000 +
+    ``--seed``, far from the seeds that drew the training data (small integers and the
+    ``rng.integers`` draws of :func:`~lfd_torch.data.sample_env` alike rarely land there)."""
+    return 1_000_000 + cfg.seed if cfg.eval_seed is None else cfg.eval_seed
+
+
 def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
     """``cfg`` with the defaults the run chose written out (``config.json``): the run directory,
-    ``lr`` for the optimiser and, for CSI, the head (``logdir`` None stays None: the run
-    directory, wherever it is). Fed back with another ``out`` it reproduces the run."""
-    from lfd_torch.trainers.base import default_lr
-
+    the optimiser, its steps and ``lr``, the evaluation seed and, for CSI, the head
+    (``logdir`` None stays None: the run directory, wherever it is). Fed back with another
+    ``out`` it reproduces the run."""
+    optimizer, steps, lr = resolved_optim(cfg)
     return dataclasses.replace(
         cfg,
         out=str(out),
-        lr=default_lr(cfg.optimizer) if cfg.lr is None else cfg.lr,
+        optimizer=optimizer,
+        steps=steps,
+        lr=lr,
+        eval_seed=eval_seed(cfg) if problem.env is not None else cfg.eval_seed,
         csi_head=csi_head(cfg, problem) if cfg.algo == "csi" else cfg.csi_head,
     )
+
+
+def check_config(cfg: TrainConfig) -> None:
+    """Refuse flags that cannot make a run, before any work (one line each)."""
+    if cfg.batch_size is not None and cfg.batch_size < 1:
+        raise UsageError(
+            f"--batch-size {cfg.batch_size}: must be >= 1 (leave it out for full-batch training)"
+        )
+    if cfg.batch_size is not None and cfg.patience is not None:
+        raise UsageError("--patience needs full-batch training: leave out --batch-size")
+    if cfg.batch_size is not None and (
+        cfg.algo in ("tree", "scirl", *TRAJECTORY_MATCHING) or (cfg.score == "boosted")
+    ):
+        raise UsageError(
+            f"--batch-size applies to gradient learners (classif, rcal, csi with --score linear "
+            f"or mlp), not to --algo {cfg.algo} --score {cfg.score}"
+        )
+    if cfg.steps is not None and cfg.steps < 0:
+        raise UsageError(f"--steps {cfg.steps}: must be >= 0")
+    if cfg.eval_episodes < 1:
+        raise UsageError(f"--eval-episodes {cfg.eval_episodes}: must be >= 1")
+    if cfg.nonexpert_trajectories < 0 or cfg.nonexpert_horizon < 1:
+        raise UsageError(
+            "--nonexpert-trajectories must be >= 0 and --nonexpert-horizon >= 1, got "
+            f"{cfg.nonexpert_trajectories} and {cfg.nonexpert_horizon}"
+        )
 
 
 def run(cfg: TrainConfig) -> dict[str, Any]:
     """Train, evaluate and write the run directory; returns the metrics."""
     if cfg.device.startswith("cuda") and not torch.cuda.is_available():
         raise UsageError(f"--device {cfg.device}: CUDA is not available on this machine")
+    check_config(cfg)
     out = Path(cfg.out or default_out(cfg))
     if out.exists():
         raise UsageError(f"--out {out}: already exists; choose another directory")
+    problem = make_problem(cfg)  # bad data is refused before anything is written
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
-        problem = make_problem(cfg)
         logger = RunLogger(cfg.logdir or tmp)
         result, metrics = fit_problem(cfg, problem, logger)
+        returns = metrics.pop("eval_returns", None)
         resolved = dataclasses.asdict(resolve(cfg, problem, out))
         _write_json(tmp / "config.json", resolved)
         _write_json(tmp / "metrics.json", metrics)
@@ -502,8 +689,12 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
             problem.save_mdp(tmp / "mdp.npz")
         if result.score is not None:
             torch.save(result.score.state_dict(), tmp / "score.pt")
+        if returns is not None:  # per-episode returns, in the order of the evaluation seeds
+            np.save(tmp / "eval_returns.npy", np.asarray(returns, dtype=np.float64))
         if "T" in metrics:
             logger.hparams(resolved, {"hparam/T": metrics["T"]})
+        elif "return_mean" in metrics:
+            logger.hparams(resolved, {"hparam/return_mean": metrics["return_mean"]})
         logger.close()
         os.replace(tmp, out)
     except BaseException:

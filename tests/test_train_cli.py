@@ -349,6 +349,7 @@ def test_linear_score_run_directory_is_consistent(
         seed=3,
         out=str(out),
         lr=3.0,
+        optimizer="subgradient",  # the linear score's default, written out
         steps=20,
         no_progress=True,
         expert_horizon=10,
@@ -435,7 +436,7 @@ _FL = ["--env", "FrozenLake-v1", "--env-kwargs", '{"is_slippery": false}']
         ),
         pytest.param(
             ["--env", "CartPole-v1", "--demos", "{demos}"],
-            r"^error: --demos: integer states, but CartPole-v1 observes Box",
+            r"^error: --demos \S+: integer states, but the env observes vectors of 4 floats",
             id="integer-demos-on-box",
         ),
         pytest.param(

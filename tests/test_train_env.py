@@ -1,0 +1,211 @@
+"""`python -m lfd_torch.train --env ...` on a continuous Gymnasium task (SPEC section 10).
+
+D_R = D_E ∪ D_NE with D_NE sampled from the env by the uniform random policy (or read from a
+file), evaluation on held-out seeds with per-episode returns and the normalised score, and the
+bad inputs that must end in one line and exit code 2 with nothing written.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+
+from lfd_torch import train
+from lfd_torch.data import ALL_FIELDS, Transitions, sample_env
+from lfd_torch.features import ObservationFeatures
+from lfd_torch.scores import MLPScore
+
+
+def controller(obs: np.ndarray, rng: np.random.Generator | None = None) -> int:
+    """A linear CartPole controller that balances for 500 steps (a stand-in expert)."""
+    return int(3 * obs[2] + obs[3] + 0.1 * obs[0] + 0.3 * obs[1] > 0)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("demos") / "cartpole.npz"
+    env = gymnasium.make("CartPole-v1")
+    sample_env(env, controller, n_trajectories=2, horizon=60, rng=0).save(path)
+    return path
+
+
+FAST = ["--env", "CartPole-v1", "--score", "mlp", "--steps", "30", "--no-progress"]
+
+
+def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
+    rc = train.main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def test_env_problem_samples_d_ne_with_the_random_policy(demos: Path) -> None:
+    cfg = train.parse_config(["--demos", str(demos), *FAST, "--nonexpert-trajectories", "7"])
+    problem = train.make_problem(cfg)
+    given = Transitions.load(demos)
+    n_e = len(given)
+    for name in ALL_FIELDS:
+        assert torch.equal(getattr(problem.transitions, name)[:n_e], getattr(given, name)), name
+    d_ne = problem.transitions.select(torch.arange(n_e, len(problem.transitions)))
+    assert d_ne.n_trajectories == 7 and int(d_ne.steps.max()) <= 4  # H_NE = 5 by default
+    assert set(d_ne.trajectory_ids.tolist()).isdisjoint(given.trajectory_ids.tolist())
+    # an independent rollout: reset each D_NE episode from its first state's seed is not
+    # observable, but every D_NE transition must be a real CartPole step from its state
+    env = gymnasium.make("CartPole-v1").unwrapped
+    for i in range(len(d_ne)):
+        env.state = d_ne.states[i].double().numpy()
+        nxt, *_ = env.step(int(d_ne.actions[i]))
+        np.testing.assert_allclose(nxt, d_ne.next_states[i].numpy(), rtol=1e-5, atol=1e-6)
+    # same seed, same D_NE; another seed, another one
+    again = train.make_problem(cfg).transitions
+    assert torch.equal(again.states, problem.transitions.states)
+    other = train.make_problem(
+        train.parse_config(
+            ["--demos", str(demos), *FAST, "--nonexpert-trajectories", "7", "--seed", "1"]
+        )
+    ).transitions
+    assert not torch.equal(other.states[n_e:], problem.transitions.states[n_e:])
+
+
+def test_nonexpert_demos_replace_the_sampled_d_ne(demos: Path, tmp_path: Path) -> None:
+    env = gymnasium.make("CartPole-v1")
+    d_ne = sample_env(env, lambda o, rng: int(rng.integers(2)), n_trajectories=3, horizon=4, rng=5)
+    d_ne.save(tmp_path / "ne.npz")
+    cfg = train.parse_config(
+        ["--demos", str(demos), *FAST, "--nonexpert-demos", str(tmp_path / "ne.npz")]
+    )
+    problem = train.make_problem(cfg)
+    n_e = len(Transitions.load(demos))
+    assert torch.equal(problem.transitions.states[n_e:], d_ne.states)
+    none = train.make_problem(
+        train.parse_config(["--demos", str(demos), *FAST, "--nonexpert-trajectories", "0"])
+    )
+    assert len(none.transitions) == n_e
+
+
+def test_env_run_directory_scores_on_held_out_seeds(demos: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "run"
+    argv = ["--demos", str(demos), *FAST, "--out", str(out), "--eval-episodes", "3"]
+    rc, stdout, err = _run([*argv, "--expert-return", "500"], capsys)
+    assert rc == 0, err
+    metrics = json.loads((out / "metrics.json").read_text())
+    config = json.loads((out / "config.json").read_text())
+    # the resolved config: Adam for the MLP score, the held-out evaluation seed
+    assert config["optimizer"] == "adam" and config["lr"] == 1e-2 and config["steps"] == 30
+    assert config["eval_seed"] == 1_000_000
+    returns = np.load(out / "eval_returns.npy", allow_pickle=False)
+    assert returns.shape == (3,)
+    # a second method: the saved Q-network rolled out on the same seeds by hand
+    score = MLPScore(ObservationFeatures(4), 2, hidden=(64, 64))
+    score.load_state_dict(torch.load(out / "score.pt", weights_only=True))
+    env = gymnasium.make("CartPole-v1")
+    by_hand = []
+    for k in range(3):
+        obs, _ = env.reset(seed=1_000_000 + k)
+        total, done = 0.0, False
+        while not done:
+            with torch.no_grad():
+                a = int(score(torch.as_tensor(obs, dtype=torch.float64)[None]).argmax(-1))
+            obs, r, terminated, truncated, _ = env.step(a)
+            total, done = total + r, terminated or truncated
+        by_hand.append(total)
+    np.testing.assert_array_equal(returns, by_hand)
+    assert metrics["return_mean"] == pytest.approx(np.mean(by_hand))
+    assert metrics["return_std"] == pytest.approx(np.std(by_hand))
+    r_rand = metrics["random_return_mean"]
+    assert 8 <= r_rand <= 60  # CartPole's random policy lasts about 22 steps
+    assert metrics["normalized_score"] == pytest.approx(
+        (np.mean(by_hand) - r_rand) / (500 - r_rand)
+    )
+    # train_accuracy on continuous observations: the greedy network's agreement with D_E
+    d_e = Transitions.load(demos)
+    with torch.no_grad():
+        greedy = score(d_e.states.double()).argmax(-1)
+    assert metrics["train_accuracy"] == pytest.approx(
+        float((greedy == d_e.actions).double().mean())
+    )
+    assert "return=" in stdout
+
+
+def test_same_seed_same_env_run(demos: Path, tmp_path: Path, capsys) -> None:
+    results = []
+    for name in ("a", "b"):
+        argv = ["--demos", str(demos), *FAST, "--eval-episodes", "2", "--out", str(tmp_path / name)]
+        assert _run([*argv, "--batch-size", "16"], capsys)[0] == 0
+        results.append(torch.load(tmp_path / name / "score.pt", weights_only=True))
+    for key in results[0]:
+        assert torch.equal(results[0][key], results[1][key]), key
+
+
+def test_minibatches_draw_from_both_sets_reproducibly(demos: Path) -> None:
+    from lfd_torch.trainers import Batch
+
+    problem = train.make_problem(train.parse_config(["--demos", str(demos), *FAST]))
+    batch = Batch(problem.expert, problem.transitions, 2, 0.9, None)
+    a = batch.sample(8, torch.Generator().manual_seed(3))
+    b = batch.sample(8, torch.Generator().manual_seed(3))
+    assert len(a.expert) == len(a.transitions) == 8
+    assert torch.equal(a.transitions.states, b.transitions.states)
+    # every drawn row is a row of its set
+    rows = {tuple(x) for x in problem.transitions.states.tolist()}
+    assert all(tuple(x) in rows for x in a.transitions.states.tolist())
+    # a set no larger than the minibatch is used whole
+    assert batch.sample(10_000, torch.Generator()).expert is problem.expert
+
+
+@pytest.mark.parametrize(
+    ("change", "pattern"),
+    [
+        ("obs-shape", r"observations have 3 values, the env's have 4"),
+        ("terminated-length", r"different lengths .*terminated=5"),
+        ("terminated-dtype", r"terminated must be a bool flag per transition"),
+        ("batch-size-0", r"--batch-size 0: must be >= 1"),
+        ("batch-size-negative", r"--batch-size -4: must be >= 1"),
+        ("minari-missing", r"not found"),
+    ],
+)
+def test_bad_env_input_exits_2_in_one_line(
+    demos: Path, tmp_path: Path, capsys, change: str, pattern: str
+) -> None:
+    arrays = Transitions.load(demos).as_numpy()
+    flags: list[str] = []
+    if change == "obs-shape":
+        arrays["states"], arrays["next_states"] = (
+            arrays["states"][:, :3],
+            arrays["next_states"][:, :3],
+        )
+    elif change == "terminated-length":
+        arrays["terminated"] = arrays["terminated"][:5]
+    elif change == "terminated-dtype":
+        arrays["terminated"] = arrays["terminated"].astype(np.int64)
+    elif change.startswith("batch-size"):
+        flags = ["--batch-size", "0" if change.endswith("0") else "-4"]
+    bad = tmp_path / "bad.npz"
+    np.savez_compressed(bad, **arrays)
+    source = str(bad)
+    if change == "minari-missing":
+        pytest.importorskip("minari")
+        source = "nothing/here-v0"
+    out = tmp_path / "r"
+    rc, stdout, err = _run(["--demos", source, *FAST, *flags, "--out", str(out)], capsys)
+    assert rc == 2
+    assert re.search(pattern, err), err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err and stdout == ""
+    assert not out.exists() and not list(tmp_path.glob(".r.*"))
+
+
+def test_observation_standardisation_is_saved_with_the_score(demos: Path) -> None:
+    d = Transitions.load(demos)
+    feats = ObservationFeatures.standardized(d.states)
+    z = feats(d.states)
+    np.testing.assert_allclose(z.mean(0).numpy(), 0.0, atol=1e-6)
+    np.testing.assert_allclose(z.std(0, unbiased=False).numpy(), 1.0, atol=1e-6)
+    score = MLPScore(feats, 2, generator=torch.Generator().manual_seed(0))
+    fresh = MLPScore(ObservationFeatures(4), 2)
+    fresh.load_state_dict(score.state_dict())
+    assert torch.equal(fresh(d.states), score(d.states))
