@@ -567,7 +567,7 @@ def fit_problem(
     if result.reward is not None and problem.mdp is not None:
         # IRL: the paper's T re-optimises the learned reward exactly with the true model
         metrics["T"] = evaluator.reward(result.reward)
-        logger.scalar("eval/T", metrics["T"], trainer.log_offset + trainer.steps)
+        logger.scalar("eval/T", metrics["T"], trainer.log_offset + trainer.gradient_steps())
     outcome = getattr(getattr(trainer, "last_run", None), "outcome", None)
     if outcome is not None and outcome.weights is not None and problem.mdp is not None:
         # Proj / MWAL output a mixture: draw one iterate per episode with these weights. Its
@@ -578,7 +578,9 @@ def fit_problem(
             float(w) * evaluator.policy(pi)["T"]
             for w, pi in zip(outcome.weights, outcome.policies, strict=True)
         )
-        logger.scalar("eval/T_mixture", metrics["T_mixture"], trainer.log_offset + trainer.steps)
+        logger.scalar(
+            "eval/T_mixture", metrics["T_mixture"], trainer.log_offset + trainer.gradient_steps()
+        )
     if problem.mdp is None and problem.env is not None and result.score is not None:
         score = result.score
 

@@ -255,10 +255,17 @@ class Trainer:
     # ------------------------------------------------------------------ hooks
     def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module | None:
         """Hook 1: the score function to optimise (None: nothing to optimise, e.g. an IRL
-        algorithm that works in :meth:`finish`). Default: the ``score`` given at init."""
+        algorithm that works in :meth:`finish`). Default: a copy of the ``score`` given at init,
+        so that every fit starts from the same initial parameters (fitting twice gives the same
+        result; the trained copy is the result's ``score``)."""
         if self.score is None:
             raise ValueError(f"{type(self).__name__} needs a score function: pass score=...")
-        return self.score
+        return copy.deepcopy(self.score)
+
+    def gradient_steps(self) -> int:
+        """The steps of the base class's torch loop (``steps``); a trainer that optimises in
+        :meth:`build_score` instead (boosting) returns 0."""
+        return self.steps
 
     def data_loss(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
         """Hook 2: the data term of the objective (logged as ``loss/margin``)."""
@@ -313,7 +320,7 @@ class Trainer:
         if score is not None:
             score = score.to(self.device)
             params = [p for p in score.parameters() if p.requires_grad]
-            if params and self.steps > 0:
+            if params and self.gradient_steps() > 0:
                 self._optimise(score, params, batch, mdp, evaluate, history, self.log_offset)
         result = self.finish(score, batch, mdp)
         result.history = history + result.history
@@ -325,7 +332,8 @@ class Trainer:
             final = {f"{k}{result.policy_suffix}": v for k, v in evaluate(result.policy).items()}
             result.metrics.update(final)
             self.logger.scalars(
-                {f"eval/{k}": v for k, v in final.items()}, self.log_offset + self.steps
+                {f"eval/{k}": v for k, v in final.items()},
+                self.log_offset + self.gradient_steps(),
             )
         # the learner's time: the evaluations on the true model are not part of it
         result.metrics["seconds"] = time.perf_counter() - start - self._eval_seconds
@@ -360,7 +368,8 @@ class Trainer:
         opt = self._make_optimizer(params)
         best_loss, best_state, since_best = math.inf, _snapshot(score), 0
         show = self.progress if self.progress is not None else sys.stderr.isatty()
-        bar = tqdm(range(self.steps), desc=self.name, disable=not show, leave=False)
+        n_steps = self.gradient_steps()
+        bar = tqdm(range(n_steps), desc=self.name, disable=not show, leave=False)
         minibatches = self.batch_size is not None
         for t in bar:
             opt.zero_grad(set_to_none=True)
@@ -380,7 +389,7 @@ class Trainer:
                 best_loss, best_state, since_best = value, _snapshot(score), 0
             else:
                 since_best += 1
-            if t % self.log_every == 0 or t == self.steps - 1:
+            if t % self.log_every == 0 or t == n_steps - 1:
                 grad_norm = math.sqrt(
                     sum(float((p.grad.double() ** 2).sum()) for p in params if p.grad is not None)
                 )

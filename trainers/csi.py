@@ -120,9 +120,9 @@ def csi_targets(
     d_r = batch.transitions
     with torch.no_grad():
         q_sa = score(d_r.states).gather(-1, d_r.actions.unsqueeze(-1)).squeeze(-1)
-        r = sampled_bellman_residual(
-            q_sa, score(d_r.next_states), batch.gamma, d_r.terminated
-        ).to(torch.float64)
+        r = sampled_bellman_residual(q_sa, score(d_r.next_states), batch.gamma, d_r.terminated).to(
+            torch.float64
+        )
     states, actions, targets = d_r.states, d_r.actions, r
     if heuristic:
         d_e, n_a = batch.expert, batch.n_actions

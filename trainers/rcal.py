@@ -173,8 +173,10 @@ class BoostedRCALTrainer(ClassifTrainer):
             self._boost(
                 score, design, preds, position, batch, mdp, self.steps, True, self.classif_steps
             )
-        self.steps = 0  # nothing left for the gradient loop of the base class
         return score
+
+    def gradient_steps(self) -> int:
+        return 0  # boosting happens in build_score: nothing is left for the torch loop
 
     def _boost(
         self,
