@@ -18,13 +18,15 @@ import dataclasses
 import json
 import os
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 import torch
@@ -108,6 +110,9 @@ class TrainConfig:
         choices=("subgradient", "adam"),
     )
     lr: float | None = _f(None, "step scale (subgradient: 3) or learning rate (adam: 1e-2)")
+    weight_decay: float | None = _f(
+        None, "Adam's decoupled weight decay (default: 0 for linear scores, 0 for --score mlp)"
+    )
     batch_size: int | None = _f(
         None,
         "minibatch size for gradient learners: each step draws this many expert pairs and D_R "
@@ -117,6 +122,7 @@ class TrainConfig:
     seed: int = _f(0, "seed of the data sets and of training")
     device: str = _f("cpu", "torch device (cpu, cuda, cuda:1, ...)")
     out: str | None = _f(None, "run directory (default runs/{env}__{algo}__{seed}__{time})")
+    force: bool = _f(False, "replace --out if it exists (once the new run is complete)")
     logdir: str | None = _f(None, "TensorBoard directory (default: the run directory)")
     demos: str | None = _f(
         None,
@@ -143,18 +149,55 @@ class UsageError(Exception):
     """A bad flag or file: reported in one line, exit code 2."""
 
 
+class _DefaultsOnce(argparse.ArgumentDefaultsHelpFormatter):
+    """Adds ``(default: X)`` to a flag's help unless the help already states its default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if "default" in text or default is None or default is False or default == "":
+            return text
+        return super()._get_help_string(action) or text
+
+
+class _Parser(argparse.ArgumentParser):
+    """One-line errors with a "did you mean" for misspelt flags and choices (exit code 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        import difflib
+        import re
+
+        flags = [s for a in self._actions for s in a.option_strings if s.startswith("--")]
+        unknown = re.match(r"unrecognized arguments: (.*)", message)
+        if unknown:
+            hints = []
+            for word in unknown.group(1).split():
+                if word.startswith("-"):
+                    close = difflib.get_close_matches(word.split("=")[0], flags, n=1, cutoff=0.6)
+                    hints.append(f"{word} (did you mean {close[0]}?)" if close else word)
+            message = "unknown flag " + ", ".join(hints or [unknown.group(1)])
+        choice = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+        if choice:
+            options = re.findall(r"'?([\w.-]+)'?", choice.group(2))
+            close = difflib.get_close_matches(choice.group(1), options, n=1, cutoff=0.5)
+            if close:
+                message += f"; did you mean {close[0]}?"
+        self.exit(2, f"error: {message} (python -m lfd_torch.train --help lists the flags)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="python -m lfd_torch.train",
         description="Train an imitation learner on a Garnet (or your own demonstrations).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_DefaultsOnce,
+        allow_abbrev=False,  # --gam must not silently mean --gamma
     )
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
         kwargs: dict[str, Any] = {"help": f.metadata["help"], "default": f.default}
-        if f.type in ("bool",) and f.name != "no_progress":
+        if f.type in ("bool",) and f.name not in ("no_progress", "force"):
             kwargs["action"] = argparse.BooleanOptionalAction
-        elif f.name == "no_progress":
+        elif f.name in ("no_progress", "force"):
             kwargs["action"] = "store_true"
         else:
             kwargs["type"] = {"int": int, "float": float, "str": str}.get(
@@ -190,6 +233,11 @@ class Problem:
 def _garnet_problem(cfg: TrainConfig) -> Problem:
     from lfd_torch.envs import make_garnet
 
+    if cfg.env_kwargs.strip():
+        raise UsageError(
+            "--env-kwargs applies to --env IDs made by gym.make; the Garnet takes --n-dims, "
+            "--garnet-seed and --gamma"
+        )
     garnet = make_garnet(cfg.n_dims, gamma=cfg.gamma, seed=cfg.garnet_seed)
     rng = np.random.default_rng(cfg.seed)
     if cfg.demos is not None:
@@ -292,6 +340,11 @@ def _env_problem(cfg: TrainConfig) -> Problem:
     n_states = int(obs.n) if isinstance(obs, gym.spaces.Discrete) else None
     n_actions = int(env.action_space.n)
     obs_dim = None if n_states is not None else int(np.prod(obs.shape))
+    if obs_dim is not None and cfg.features != "tabular":
+        raise UsageError(
+            f"--features {cfg.features} needs a tabular env; {cfg.env} observes vectors, which "
+            "score functions take as they are (leave out --features)"
+        )
     expert = load_demos(cfg.demos, n_states, n_actions, obs_dim)
     nonexpert = _env_nonexpert(cfg, env, n_states, n_actions, obs_dim)
     if nonexpert is not None and nonexpert.states.dtype != expert.states.dtype:
@@ -398,11 +451,8 @@ def make_trainer(
         "logger": logger,
         "progress": False if cfg.no_progress else None,
     }
-    optimizer, steps, lr = resolved_optim(cfg)
     optim: dict[str, Any] = {
-        "steps": steps,
-        "optimizer": optimizer,
-        "lr": lr,
+        **resolved_optim(cfg),
         "batch_size": cfg.batch_size,
         "patience": cfg.patience,
     }
@@ -432,7 +482,7 @@ def make_trainer(
             return T.BoostedRCALTrainer(
                 features=_tree_input(problem),
                 lam=cfg.lam if kind == "rcal" else 0.0,
-                steps=steps,
+                steps=optim["steps"],
                 max_depth=cfg.boost_depth,
                 **common,
             )
@@ -603,16 +653,21 @@ def csi_head(cfg: TrainConfig, problem: Problem) -> str:
     return "exact" if cfg.known_dynamics and problem.mdp is not None else "ridge"
 
 
-def resolved_optim(cfg: TrainConfig) -> tuple[str, int, float]:
-    """``(optimizer, steps, lr)`` of the run: the flags, else the defaults of its score function
-    (:func:`lfd_torch.trainers.base.optim_defaults`: Adam for ``--score mlp``, the authors'
-    normalised subgradient otherwise)."""
+def resolved_optim(cfg: TrainConfig) -> dict[str, Any]:
+    """``optimizer``, ``steps``, ``lr`` and ``weight_decay`` of the run: the flags, else the
+    defaults of its score function (:func:`lfd_torch.trainers.base.optim_defaults`: Adam for
+    ``--score mlp``, the authors' normalised subgradient otherwise)."""
     from lfd_torch.trainers.base import LINEAR_DEFAULTS, NEURAL_DEFAULTS, default_lr
 
     defaults = NEURAL_DEFAULTS if cfg.score == "mlp" else LINEAR_DEFAULTS
     optimizer = cfg.optimizer or defaults.optimizer
-    steps = defaults.steps if cfg.steps is None else cfg.steps
-    return optimizer, steps, default_lr(optimizer) if cfg.lr is None else cfg.lr
+    decay = defaults.weight_decay if optimizer == "adam" else 0.0
+    return {
+        "optimizer": optimizer,
+        "steps": defaults.steps if cfg.steps is None else cfg.steps,
+        "lr": default_lr(optimizer) if cfg.lr is None else cfg.lr,
+        "weight_decay": decay if cfg.weight_decay is None else cfg.weight_decay,
+    }
 
 
 def eval_seed(cfg: TrainConfig) -> int:
@@ -627,13 +682,10 @@ def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
     the optimiser, its steps and ``lr``, the evaluation seed and, for CSI, the head
     (``logdir`` None stays None: the run directory, wherever it is). Fed back with another
     ``out`` it reproduces the run."""
-    optimizer, steps, lr = resolved_optim(cfg)
     return dataclasses.replace(
         cfg,
         out=str(out),
-        optimizer=optimizer,
-        steps=steps,
-        lr=lr,
+        **resolved_optim(cfg),
         eval_seed=eval_seed(cfg) if problem.env is not None else cfg.eval_seed,
         csi_head=csi_head(cfg, problem) if cfg.algo == "csi" else cfg.csi_head,
     )
@@ -654,6 +706,12 @@ def check_config(cfg: TrainConfig) -> None:
             f"--batch-size applies to gradient learners (classif, rcal, csi with --score linear "
             f"or mlp), not to --algo {cfg.algo} --score {cfg.score}"
         )
+    if cfg.weight_decay is not None and not (
+        np.isfinite(cfg.weight_decay) and cfg.weight_decay >= 0
+    ):
+        raise UsageError(f"--weight-decay {cfg.weight_decay}: must be finite and >= 0")
+    if cfg.weight_decay and resolved_optim(cfg)["optimizer"] != "adam":
+        raise UsageError("--weight-decay needs --optimizer adam (the subgradient takes none)")
     if cfg.steps is not None and cfg.steps < 0:
         raise UsageError(f"--steps {cfg.steps}: must be >= 0")
     if cfg.eval_episodes < 1:
@@ -671,11 +729,14 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
         raise UsageError(f"--device {cfg.device}: CUDA is not available on this machine")
     check_config(cfg)
     out = Path(cfg.out or default_out(cfg))
-    if out.exists():
-        raise UsageError(f"--out {out}: already exists; choose another directory")
+    if out.exists() and not (cfg.force and out.is_dir()):
+        raise UsageError(f"--out {out}: already exists; choose another directory or pass --force")
     problem = make_problem(cfg)  # bad data is refused before anything is written
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o777 & ~umask)  # mkdtemp makes it 0700; a run directory follows the umask
     try:
         logger = RunLogger(cfg.logdir or tmp)
         result, metrics = fit_problem(cfg, problem, logger)
@@ -698,7 +759,13 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
         elif "return_mean" in metrics:
             logger.hparams(resolved, {"hparam/return_mean": metrics["return_mean"]})
         logger.close()
-        os.replace(tmp, out)
+        if out.exists():  # --force: the old run goes only once the new one is complete
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
+            os.replace(out, old / out.name)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -724,6 +791,9 @@ def summary_line(cfg: TrainConfig, metrics: dict[str, Any]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     cfg = parse_config(argv)
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM (a scheduler, `kill`) unwinds like Ctrl-C: the hidden run directory is removed
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         metrics = run(cfg)
     except (UsageError, DataError, ValueError) as err:
@@ -731,6 +801,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     print(summary_line(cfg, metrics))
     return 0
+
+
+def _terminate(signum: int, frame: Any) -> None:
+    raise SystemExit(128 + signum)
 
 
 if __name__ == "__main__":

@@ -350,6 +350,7 @@ def test_linear_score_run_directory_is_consistent(
         out=str(out),
         lr=3.0,
         optimizer="subgradient",  # the linear score's default, written out
+        weight_decay=0.0,
         steps=20,
         no_progress=True,
         expert_horizon=10,

@@ -209,3 +209,82 @@ def test_observation_standardisation_is_saved_with_the_score(demos: Path) -> Non
     fresh = MLPScore(ObservationFeatures(4), 2)
     fresh.load_state_dict(score.state_dict())
     assert torch.equal(fresh(d.states), score(d.states))
+
+
+# --------------------------------------------------------------------------- CLI polish
+@pytest.mark.parametrize(
+    ("argv", "pattern"),
+    [
+        (["--gam", "0.95"], r"unknown flag --gam \(did you mean --gamma\?\)"),
+        (["--algo", "rcl"], r"invalid choice: 'rcl'.*did you mean rcal\?"),
+        (["--env-kwargs", '{"a": 1}'], r"--env-kwargs applies to --env IDs"),
+    ],
+)
+def test_cli_mistakes_get_one_line(argv: list[str], pattern: str, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "r"
+    try:
+        code = train.main([*argv, "--out", str(out), "--steps", "2", "--no-progress"])
+    except SystemExit as exit_:  # argparse's errors exit from parse_args
+        code = exit_.code
+    assert code == 2
+    err = capsys.readouterr().err
+    assert re.search(pattern, err), err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_features_flag_is_refused_on_vector_observations(demos: Path, tmp_path: Path, capsys):
+    rc, _, err = _run(["--demos", str(demos), *FAST, "--features", "rbf"], capsys)
+    assert rc == 2 and "--features rbf needs a tabular env" in err
+
+
+def test_help_states_each_default_once() -> None:
+    text = train.build_parser().format_help()
+    blocks = re.split(r"\n  (?=--)", text.split("options:", 1)[1])
+    assert len(blocks) > 30
+    for block in blocks:
+        assert block.count("(default") <= 1, block
+
+
+def test_force_replaces_a_run_and_the_directory_follows_the_umask(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "r"
+    argv = ["--out", str(out), "--steps", "2", "--no-progress", "--expert-horizon", "5"]
+    assert _run(argv, capsys)[0] == 0
+    assert _run(argv, capsys)[0] == 2  # exists
+    first = (out / "metrics.json").stat().st_mtime_ns
+    assert _run([*argv, "--force"], capsys)[0] == 0
+    assert (out / "metrics.json").stat().st_mtime_ns != first
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]  # no hidden leftovers
+    import os
+
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (out.stat().st_mode & 0o777) == 0o777 & ~umask
+
+
+def test_sigterm_removes_the_hidden_run_directory(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "r"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "lfd_torch.train",
+            "--out",
+            str(out),
+            "--steps",
+            "1000000",
+            "--no-progress",
+        ],
+        stderr=subprocess.PIPE,
+    )
+    deadline = time.time() + 60
+    while not list(tmp_path.glob(".r.*")) and time.time() < deadline:
+        time.sleep(0.1)
+    assert list(tmp_path.glob(".r.*")), "the run never started"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+    assert list(tmp_path.iterdir()) == []

@@ -75,6 +75,7 @@ class OptimDefaults:
 
     optimizer: OptimizerName
     steps: int
+    weight_decay: float = 0.0
 
 
 LINEAR_DEFAULTS = OptimDefaults("subgradient", 300)
@@ -187,6 +188,8 @@ class Trainer:
         batch_size: minibatch size: each step draws this many expert pairs and this many D_R
             transitions with replacement (:meth:`Batch.sample`). None: full batch. With
             minibatches the last iterate is kept (a minibatch objective cannot rank iterates).
+        weight_decay: Adam's decoupled weight decay (AdamW); default by score function (see
+            :data:`NEURAL_DEFAULTS`); the subgradient optimiser takes none.
         margin: the large-margin ``l`` (SPEC: 1).
         patience: stop when the objective has not improved for this many steps (off: None).
         seed: seeds torch (and the algorithm's own generators).
@@ -208,6 +211,7 @@ class Trainer:
         steps: int | None = None,
         optimizer: OptimizerName | None = None,
         lr: float | None = None,
+        weight_decay: float | None = None,
         batch_size: int | None = None,
         margin: float = 1.0,
         patience: int | None = None,
@@ -221,6 +225,12 @@ class Trainer:
         defaults = optim_defaults(score)
         steps = defaults.steps if steps is None else steps
         optimizer = defaults.optimizer if optimizer is None else optimizer
+        if weight_decay is None:
+            weight_decay = defaults.weight_decay if optimizer == "adam" else 0.0
+        if not (math.isfinite(weight_decay) and weight_decay >= 0):
+            raise ValueError(f"weight_decay must be finite and >= 0, got {weight_decay}")
+        if weight_decay > 0 and optimizer != "adam":
+            raise ValueError("weight_decay needs optimizer='adam' (the subgradient takes none)")
         if steps < 0:
             raise ValueError(f"steps must be >= 0, got {steps}")
         if optimizer not in ("subgradient", "adam"):
@@ -240,6 +250,7 @@ class Trainer:
         self.steps = steps
         self.optimizer: OptimizerName = optimizer
         self.lr = lr
+        self.weight_decay = weight_decay
         self.batch_size = batch_size
         self.margin = margin
         self.patience = patience
@@ -292,6 +303,8 @@ class Trainer:
     def _make_optimizer(self, params: list[Tensor]) -> torch.optim.Optimizer:
         lr = default_lr(self.optimizer) if self.lr is None else self.lr
         if self.optimizer == "adam":
+            if self.weight_decay > 0:
+                return torch.optim.AdamW(params, lr=lr, weight_decay=self.weight_decay)
             return torch.optim.Adam(params, lr=lr)
         return NormalizedSubgradient(params, scale=lr)
 

@@ -76,6 +76,7 @@ class RCALTrainer(ClassifTrainer):
             steps=self.classif_steps,
             optimizer=self.optimizer,  # type: ignore[arg-type]
             lr=self.lr,
+            weight_decay=self.weight_decay,
             batch_size=self.batch_size,
             margin=self.margin,
             patience=self.patience,
