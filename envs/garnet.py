@@ -26,6 +26,7 @@ from torch import Tensor
 
 from lfd_torch.atomic import atomic_open
 from lfd_torch.mdp import TabularMDP, solve
+from lfd_torch.npz import NpzError, read_npz
 
 __all__ = ["Garnet", "make_garnet", "grid_coords", "load_mdp_npz", "MDP_FILENAME"]
 
@@ -317,40 +318,29 @@ def load_mdp_npz(path: str | os.PathLike[str]) -> tuple[TabularMDP, np.ndarray]:
         ValueError: naming the missing key, bad dtype or shape, and how to fix it.
     """
     file = _resolve(path)
+    if not file.exists():
+        raise FileNotFoundError(f"no such file: {file}")
     try:
-        npz = np.load(file, allow_pickle=False)
-    except ValueError as err:  # numpy refuses pickled content; anything else is not an npz
+        found = read_npz(file, names=_NPZ_KEYS)  # member by member, sizes checked first
+    except NpzError as err:
         raise ValueError(
-            f"{file} is not an mdp.npz archive readable without pickle ({err}); write it with "
-            "numpy.savez using plain numeric arrays, e.g. Garnet.save"
+            f"{err}; write it with Garnet.save (numpy.savez of plain arrays)"
         ) from None
-    if not isinstance(npz, np.lib.npyio.NpzFile):
+    missing = [k for k in _NPZ_KEYS if k not in found]
+    if missing:
         raise ValueError(
-            f"{file} holds a single array, not an .npz archive with keys {sorted(_NPZ_KEYS)}; "
-            "write it with numpy.savez(file, next_states=..., probs=..., ...)"
+            f"{file} lacks key(s) {missing} (found {sorted(found)}); an mdp.npz needs "
+            + ", ".join(f"{k} {shape} {dt}" for k, (dt, shape) in _NPZ_KEYS.items())
         )
     arrays: dict[str, np.ndarray] = {}
-    with npz:
-        missing = [k for k in _NPZ_KEYS if k not in npz.files]
-        if missing:
+    for key, (dtype, shape) in _NPZ_KEYS.items():
+        arr = found[key]
+        if arr.dtype != dtype:
             raise ValueError(
-                f"{file} lacks key(s) {missing} (found {sorted(npz.files)}); an mdp.npz needs "
-                + ", ".join(f"{k} {shape} {dt}" for k, (dt, shape) in _NPZ_KEYS.items())
+                f"{file}: key {key!r} has dtype {arr.dtype}, expected {dtype} {shape}; "
+                f"convert it with .astype(numpy.{dtype})"
             )
-        for key, (dtype, shape) in _NPZ_KEYS.items():
-            try:
-                arr = npz[key]
-            except ValueError:  # an object array: numpy would need pickle to read it
-                raise ValueError(
-                    f"{file}: key {key!r} is an object (pickled) array, which is never loaded; "
-                    f"store it as a plain {dtype} array of shape {shape}"
-                ) from None
-            if arr.dtype != dtype:
-                raise ValueError(
-                    f"{file}: key {key!r} has dtype {arr.dtype}, expected {dtype} {shape}; "
-                    f"convert it with .astype(numpy.{dtype})"
-                )
-            arrays[key] = arr
+        arrays[key] = arr
     ns, p, r, g, coords = (arrays[k] for k in _NPZ_KEYS)
     if ns.ndim != 3:
         raise ValueError(f"{file}: next_states must have shape [S, A, B], got {ns.shape}")
@@ -365,6 +355,8 @@ def load_mdp_npz(path: str | os.PathLike[str]) -> tuple[TabularMDP, np.ndarray]:
         raise ValueError(
             f"{file}: gamma must be a 0-d array (numpy.asarray(0.9)), got shape {g.shape}"
         )
+    if not (np.isfinite(g) and 0.0 <= float(g) < 1.0):
+        raise ValueError(f"{file}: gamma must be a number in [0, 1), got {g}")
     if coords.ndim != 2 or coords.shape[0] != ns.shape[0] or coords.shape[1] < 1:
         raise ValueError(
             f"{file}: coords must have shape [S, d] = [{ns.shape[0]}, d >= 1], got {coords.shape}"

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import zipfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +35,7 @@ from torch import Tensor
 
 from lfd_torch.atomic import atomic_open
 from lfd_torch.mdp import TabularMDP
+from lfd_torch.npz import DEFAULT_MAX_BYTES, NpzError, read_npz
 
 __all__ = [
     "FIELDS",
@@ -259,44 +259,28 @@ class Transitions:
             np.savez_compressed(f, **self.as_numpy())
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> Transitions:
+    def load(
+        cls, path: str | os.PathLike[str], *, max_bytes: int = DEFAULT_MAX_BYTES
+    ) -> Transitions:
         """Read a file written by :meth:`save` (``allow_pickle=False``) and validate it.
 
         Every problem with the file is a :class:`DataError`; extra arrays are ignored. A file
         without ``terminated`` / ``truncated`` (written before they existed, or by another tool)
-        loads as never-terminating.
+        loads as never-terminating. The archive is read member by member
+        (:func:`lfd_torch.npz.read_npz`): declared sizes above ``max_bytes`` in total, duplicate
+        member names and object arrays are refused before anything is inflated.
         """
         path = Path(path)
-        if not path.is_file():
-            raise DataError(f"no data file at {str(path)!r}; check the path")
-        if not zipfile.is_zipfile(path):
-            raise DataError(
-                f"{str(path)!r} is not an .npz archive (or is truncated); write data sets with "
-                "Transitions.save"
-            )
         try:
-            with np.load(path, allow_pickle=False) as npz:
-                missing = [name for name in FIELDS if name not in npz.files]
-                if missing:
-                    raise DataError(
-                        f"{str(path)!r} lacks the arrays {missing}; a data file needs exactly "
-                        f"{list(FIELDS)} (found {sorted(npz.files)})"
-                    )
-                arrays = {name: npz[name] for name in ALL_FIELDS if name in npz.files}
-        except DataError:
-            raise
-        except ValueError as err:
-            if "pickle" in str(err) or "Object arrays" in str(err):
-                raise DataError(
-                    f"{str(path)!r} contains object arrays (pickled data), which lfd_torch never "
-                    "loads because unpickling can run code; re-save it with plain numeric arrays"
-                ) from err
-            raise DataError(f"cannot read {str(path)!r}: {err}; re-create the file") from err
-        except Exception as err:  # zipfile, zlib, OSError...: any unreadable file is a DataError
+            arrays = read_npz(path, names=ALL_FIELDS, max_bytes=max_bytes)
+        except NpzError as err:
+            raise DataError(str(err)) from None
+        missing = [name for name in FIELDS if name not in arrays]
+        if missing:
             raise DataError(
-                f"cannot read {str(path)!r} ({type(err).__name__}: {err}); the file is "
-                "damaged or truncated, re-create it"
-            ) from err
+                f"{str(path)!r} lacks the arrays {missing}; a data file needs "
+                f"{list(FIELDS)} (and optionally {list(FLAG_FIELDS)}; found {sorted(arrays)})"
+            )
         try:
             return cls.from_numpy(**arrays)
         except DataError as err:

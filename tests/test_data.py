@@ -210,7 +210,7 @@ def test_object_array_file_is_rejected_and_never_unpickled(tmp_path: Path) -> No
     marker, path = tmp_path / "marker", tmp_path / "evil.npz"
     arrays = hand_transitions(states=np.array([_Payload(marker)] * 5, dtype=object))
     np.savez(path, **arrays)  # allow_pickle defaults to True when writing
-    with pytest.raises(DataError, match="object arrays.*never loads"):
+    with pytest.raises(DataError, match="object array.*never loaded"):
         Transitions.load(path)
     assert not marker.exists()
     # The file really is dangerous: numpy with allow_pickle=True would have run the payload.
@@ -223,11 +223,11 @@ def test_file_errors(tmp_path: Path) -> None:
     text.write_text("states,actions\n0,1\n")
     with pytest.raises(DataError, match="not an .npz archive"):
         Transitions.load(text)
-    with pytest.raises(DataError, match="no data file"):
+    with pytest.raises(DataError, match="no such file"):
         Transitions.load(tmp_path / "missing.npz")
     partial = tmp_path / "partial.npz"
     np.savez(partial, **{k: v for k, v in hand_transitions().items() if k != "steps"})
-    with pytest.raises(DataError, match=r"lacks the arrays \['steps'\].*needs exactly"):
+    with pytest.raises(DataError, match=r"lacks the arrays \[.steps.\].*needs"):
         Transitions.load(partial)
     good = tmp_path / "good.npz"
     Transitions.from_numpy(**hand_transitions()).save(good)

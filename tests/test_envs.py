@@ -273,7 +273,7 @@ def test_corrupted_file_raises_helpful_error(
 def test_pickle_file_is_refused(tmp_path) -> None:
     file = tmp_path / "mdp.npz"
     file.write_bytes(pickle.dumps({"next_states": 1}))
-    with pytest.raises(ValueError, match="without pickle"):
+    with pytest.raises(ValueError, match="is a pickle, not an .npz archive"):
         load_mdp_npz(file)
 
 
