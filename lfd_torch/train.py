@@ -445,6 +445,14 @@ def make_trainer(
     refitting it: CSI's step 1, or linear RCAL's Classif warm start."""
     import lfd_torch.trainers as T
 
+    tabular_only = cfg.algo in ("csi", "scirl", *TRAJECTORY_MATCHING) or cfg.score == "boosted"
+    if problem.obs_dim is not None and tabular_only:
+        what = "--score boosted" if cfg.score == "boosted" else f"--algo {cfg.algo}"
+        raise UsageError(
+            f"{what} needs integer states (a tabular env); {cfg.env} observes vectors: use "
+            "--algo classif, rcal or tree with --score mlp or linear"
+        )
+
     common: dict[str, Any] = {
         "seed": cfg.seed,
         "device": cfg.device,

@@ -288,3 +288,21 @@ def test_sigterm_removes_the_hidden_run_directory(tmp_path: Path) -> None:
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=60) == 128 + signal.SIGTERM
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--algo", "scirl"],
+        ["--algo", "csi"],
+        ["--algo", "mmp"],
+        ["--algo", "rcal", "--score", "boosted"],
+    ],
+)
+def test_tabular_only_learners_are_refused_on_vector_observations(
+    demos: Path, tmp_path: Path, capsys, flags: list[str]
+) -> None:
+    out = tmp_path / "r"
+    rc, stdout, err = _run(["--demos", str(demos), *FAST, *flags, "--out", str(out)], capsys)
+    assert rc == 2 and "needs integer states" in err, err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
