@@ -84,6 +84,14 @@ class TrainConfig:
     nonexpert_trajectories: int = _f(200, "L_NE: random-policy trajectories")
     nonexpert_horizon: int = _f(5, "H_NE: transitions per random trajectory")
     lam: float = _f(0.1, "RCAL's lambda on mean |J*Q|")
+    constraint: list[str] = field(
+        default_factory=list,
+        metadata={
+            "help": "a reward prior added to RCAL (and CSI's RCAL step) as NAME[:WEIGHT], "
+            "repeatable: l1 (RCAL's own: l1:W is --lam W), state-only (default weight 10), l2 "
+            "(default 1), or module:Class for a RewardConstraint of your own (default 1)"
+        },
+    )
     csi_score: str = _f("rcal", "CSI step 1: the score learner", choices=("classif", "rcal"))
     csi_head: str | None = _f(
         None,
@@ -199,6 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
             kwargs["action"] = argparse.BooleanOptionalAction
         elif f.name in ("no_progress", "force"):
             kwargs["action"] = "store_true"
+        elif f.name == "constraint":
+            kwargs.update(action="append", default=None, metavar="NAME[:WEIGHT]")
         else:
             kwargs["type"] = {"int": int, "float": float, "str": str}.get(
                 str(f.type).split(" | ")[0], str
@@ -210,7 +220,78 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_config(argv: Sequence[str] | None = None) -> TrainConfig:
-    return TrainConfig(**vars(build_parser().parse_args(argv)))
+    values = vars(build_parser().parse_args(argv))
+    values["constraint"] = values["constraint"] or []
+    return TrainConfig(**values)
+
+
+CONSTRAINT_WEIGHTS = {"l1": 0.1, "state-only": 10.0, "l2": 1.0}
+"""The weight of a ``--constraint NAME`` given without one (a user's class: 1)."""
+
+
+def parse_constraints(cfg: TrainConfig, problem: Problem | None = None) -> list[tuple[Any, float]]:
+    """``--constraint`` as ``(RewardConstraint, weight)`` pairs for RCAL's ``extra_constraints``
+    (``l1`` is RCAL's own term: it sets ``lam`` instead, see :func:`rcal_lam`). A user's
+    ``module:Class`` is built by ``Class.from_problem(problem)`` when it has that classmethod
+    (a constraint that needs the grid's coordinates, say), else by ``Class()``."""
+    import importlib
+    import math
+
+    from lfd_torch.trainers import L2Reward, RewardConstraint, StateOnlyReward
+
+    out: list[tuple[Any, float]] = []
+    for text in cfg.constraint:
+        name, weight = _split_constraint(text)
+        if not (math.isfinite(weight) and weight >= 0):
+            raise UsageError(f"--constraint {text}: the weight must be finite and >= 0")
+        if name == "l1":
+            continue
+        if name in ("state-only", "l2"):
+            out.append((StateOnlyReward() if name == "state-only" else L2Reward(), weight))
+            continue
+        module_name, colon, class_name = name.partition(":")
+        if not colon or not module_name or not class_name:
+            known = ", ".join(CONSTRAINT_WEIGHTS)
+            raise UsageError(
+                f"--constraint {text}: unknown name {name!r}; use one of {known}, or "
+                "module:Class for your own RewardConstraint"
+            )
+        try:
+            cls = getattr(importlib.import_module(module_name), class_name)
+        except (ImportError, AttributeError) as err:
+            raise UsageError(f"--constraint {text}: cannot import {name} ({err})") from None
+        if not (isinstance(cls, type) and issubclass(cls, RewardConstraint)):
+            raise UsageError(f"--constraint {text}: {name} is not a RewardConstraint subclass")
+        try:
+            made = cls.from_problem(problem) if hasattr(cls, "from_problem") else cls()
+        except Exception as err:  # a user's constructor: report it in one line
+            raise UsageError(f"--constraint {text}: building {name} failed ({err})") from None
+        out.append((made, weight))
+    return out
+
+
+def _split_constraint(text: str) -> tuple[str, float]:
+    """``NAME[:WEIGHT]`` as ``(name, weight)``; ``module:Class`` alone has no weight."""
+    head, sep, tail = text.rpartition(":")
+    if sep:
+        try:
+            return head, float(tail)
+        except ValueError:
+            if head in CONSTRAINT_WEIGHTS:
+                raise UsageError(
+                    f"--constraint {text}: the weight {tail!r} is not a number"
+                ) from None
+    return text, CONSTRAINT_WEIGHTS.get(text, 1.0)
+
+
+def rcal_lam(cfg: TrainConfig) -> float:
+    """RCAL's lambda: ``--constraint l1:W`` when given (the last one), else ``--lam``."""
+    lam = cfg.lam
+    for text in cfg.constraint:
+        name, weight = _split_constraint(text)
+        if name == "l1":
+            lam = weight
+    return lam
 
 
 # ------------------------------------------------------------------------------------ problem
@@ -485,11 +566,26 @@ def make_trainer(
             **common,
         )
 
+    extra = parse_constraints(cfg, problem)
+    if extra and not (cfg.algo == "rcal" or (cfg.algo == "csi" and cfg.csi_score == "rcal")):
+        raise UsageError(
+            f"--constraint applies to RCAL (--algo rcal, or csi with --csi-score rcal), not to "
+            f"--algo {cfg.algo}"
+        )
+    if problem.obs_dim is not None and any(c.name == "state_only_reward" for c, _ in extra):
+        raise UsageError(
+            "--constraint state-only needs integer states: on vector observations a state-only "
+            "reward is a parametrisation (a reward head that sees the observation only), not a "
+            "penalty on J*Q"
+        )
+    lam = rcal_lam(cfg)
+
     def score_learner(kind: str) -> Any:
         if cfg.score == "boosted":
             return T.BoostedRCALTrainer(
                 features=_tree_input(problem),
-                lam=cfg.lam if kind == "rcal" else 0.0,
+                lam=lam if kind == "rcal" else 0.0,
+                extra_constraints=extra if kind == "rcal" else (),
                 steps=optim["steps"],
                 max_depth=cfg.boost_depth,
                 **common,
@@ -498,7 +594,9 @@ def make_trainer(
         if kind == "classif":
             return T.ClassifTrainer(score=score, **optim, **common)
         warm = step1 if cfg.algo == "rcal" else None
-        return T.RCALTrainer(score=score, lam=cfg.lam, warm_start=warm, **optim, **common)
+        return T.RCALTrainer(
+            score=score, lam=lam, extra_constraints=extra, warm_start=warm, **optim, **common
+        )
 
     if cfg.algo in ("classif", "rcal"):
         return score_learner(cfg.algo)
