@@ -88,8 +88,8 @@ class TrainConfig:
         default_factory=list,
         metadata={
             "help": "a reward prior added to RCAL (and CSI's RCAL step) as NAME[:WEIGHT], "
-            "repeatable: l1 (RCAL's own: l1:W is --lam W), state-only (default weight 10), l2 "
-            "(default 1), or module:Class for a RewardConstraint of your own (default 1)"
+            "repeatable: l1 (RCAL's own: l1:W is --lam W), state-only (weight 10 when left "
+            "out), l2 (1), or module:Class for a RewardConstraint of your own (1)"
         },
     )
     csi_score: str = _f("rcal", "CSI step 1: the score learner", choices=("classif", "rcal"))
@@ -109,7 +109,7 @@ class TrainConfig:
     solver_iterations: int = _f(10, "MDP solves of Proj, MWAL and MMP (paper: 10)")
     lspi_ridge: float = _f(1e-2, "ridge of LSPI, the solver of Proj/MWAL/MMP without the model")
     steps: int | None = _f(
-        None, "optimisation steps (default: 300 for linear scores, 300 for --score mlp)"
+        None, "optimisation steps (default: 300, for linear and --score mlp alike)"
     )
     optimizer: str | None = _f(
         None,
@@ -119,7 +119,7 @@ class TrainConfig:
     )
     lr: float | None = _f(None, "step scale (subgradient: 3) or learning rate (adam: 1e-2)")
     weight_decay: float | None = _f(
-        None, "Adam's decoupled weight decay (default: 0 for linear scores, 0 for --score mlp)"
+        None, "Adam's decoupled weight decay (default: 1.0 for --score mlp, none for linear)"
     )
     batch_size: int | None = _f(
         None,

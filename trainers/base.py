@@ -82,9 +82,10 @@ LINEAR_DEFAULTS = OptimDefaults("subgradient", 300)
 """Linear scores (and every non-neural one): the authors' normalised subgradient, 300 steps,
 which reproduces the paper's numbers."""
 
-NEURAL_DEFAULTS = OptimDefaults("adam", 300)
-"""MLP Q-networks: Adam (lr 1e-2), 300 full-batch steps; measured on the control-task benchmark
-(docs/benchmarks.md)."""
+NEURAL_DEFAULTS = OptimDefaults("adam", 300, weight_decay=1.0)
+"""MLP Q-networks: Adam (lr 1e-2) with decoupled weight decay 1.0 (AdamW), 300 full-batch
+steps. Chosen on the control-task benchmark (docs/control.md): without weight decay MLP RCAL
+from one CartPole episode reached a normalised score of 0.73, with it 0.97."""
 
 
 def optim_defaults(score: nn.Module | None) -> OptimDefaults:
