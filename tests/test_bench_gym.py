@@ -1,0 +1,131 @@
+"""scripts/bench_gym.py on a tiny setting: one record per method, the same transitions for every
+method, the normalised score of the stored returns, the report files, and resuming."""
+
+from __future__ import annotations
+
+import gzip
+import importlib.util
+import json
+import sys
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+import pytest
+
+from lfd_torch.data import Transitions, sample_env
+
+ROOT = Path(__file__).resolve().parents[1]
+EXPERT_RETURN, RANDOM_RETURN = 60.0, 22.0
+
+
+def load_script() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("bench_gym", ROOT / "scripts" / "bench_gym.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["bench_gym"] = module  # dataclasses resolve their module by name
+    spec.loader.exec_module(module)
+    return module
+
+
+bench = load_script()
+
+
+@pytest.fixture(scope="module")
+def experts(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A hand-made CartPole expert (the balancing controller), 3 episodes of 60 steps, and its
+    experts.json."""
+    import gymnasium as gym
+
+    root = tmp_path_factory.mktemp("experts")
+    env = gym.make("CartPole-v1")
+
+    def controller(o: Any, rng: np.random.Generator) -> int:
+        return int(3 * o[2] + o[3] + 0.1 * o[0] + 0.3 * o[1] > 0)
+
+    sample_env(env, controller, n_trajectories=3, horizon=60, rng=0).save(root / "CartPole-v1.npz")
+    refs = {"expert_return_mean": EXPERT_RETURN, "random_return_mean": RANDOM_RETURN}
+    (root / "experts.json").write_text(json.dumps({"CartPole-v1": refs}))
+    return root
+
+
+def argv(experts: Path, out: Path, *extra: str) -> list[str]:
+    methods = ["classif", "rcal", *(["bc"] if bench.bc_available() else [])]
+    return [
+        "--experts-dir", str(experts), "--out", str(out), "--tasks", "CartPole-v1",
+        "--n-episodes", "1", "--seeds", "0", "--methods", *methods,
+        "--lfd-flags", "--steps 5 --nonexpert-trajectories 10", "--bc-batches", "5",
+        "--eval-episodes", "2", *extra,
+    ]  # fmt: skip
+
+
+def read(out: Path) -> list[dict[str, Any]]:
+    with gzip.open(out / "gym.jsonl.gz", "rt") as f:
+        return [json.loads(line) for line in f]
+
+
+def test_bench_gym_records_report_and_resume(
+    experts: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "bench"
+    assert bench.main(argv(experts, out)) == 0
+    rows = read(out)
+    methods = ["classif", "rcal", *(["bc"] if bench.bc_available() else [])]
+    assert sorted(r["method"] for r in rows) == sorted(methods)  # one row per method
+    data = Transitions.load(experts / "CartPole-v1.npz")
+    (episode,) = rows[0]["episodes"]
+    n_rows = int((data.trajectory_ids == episode).sum())
+    for r in rows:
+        assert (r["task"], r["setting"], r["seed"]) == ("CartPole-v1", "1", 0)
+        # every method saw exactly the selected episode: same ids, count and hash
+        assert r["episodes"] == [episode] and r["n_transitions"] == n_rows
+        assert r["seen_sha256"] == r["data_sha256"] == rows[0]["data_sha256"]
+        assert len(r["eval_returns"]) == 2 and r["eval_seed"] == 1_000_000
+        assert r["return_mean"] == pytest.approx(np.mean(r["eval_returns"]))
+        expected = (r["return_mean"] - RANDOM_RETURN) / (EXPERT_RETURN - RANDOM_RETURN)
+        assert r["normalized_score"] == pytest.approx(expected)
+    for r in rows:
+        if r["method"] in ("classif", "rcal"):
+            assert r["lfd_config"]["steps"] == 5 and r["lfd_config"]["score"] == "mlp"
+        else:
+            assert r["bc_batches"] == 5
+    rcal = next(r for r in rows if r["method"] == "rcal")
+    assert rcal["n_nonexpert"] > 0  # D_NE sampled by the random policy
+    md = (out / "gym.md").read_text()
+    assert "| CartPole-v1 | 1 |" in md and "scripts/bench_gym.py" in md and "CPU cores" in md
+    assert (out / "gym.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    printed = capsys.readouterr().out
+    assert printed.count("CartPole-v1 N=1 seed=0") == len(methods)
+
+    # resuming: nothing is run again, nothing is appended
+    assert bench.main(argv(experts, out)) == 0
+    assert len(read(out)) == len(rows)
+    assert capsys.readouterr().out.count("done, skipped") == len(methods)
+
+    # the same key under other flags is refused, not mixed in
+    assert bench.main([*argv(experts, out), "--eval-episodes", "3"]) == 2
+    assert len(read(out)) == len(rows)
+
+    # --report-only rebuilds the report from the records alone
+    (out / "gym.md").unlink()
+    assert bench.main(["--out", str(out), "--report-only"]) == 0
+    assert (out / "gym.md").read_text() == md
+
+
+def test_selection_is_a_function_of_seed_and_n(experts: Path) -> None:
+    data = Transitions.load(experts / "CartPole-v1.npz")
+    one = bench.select(data, bench.Setting.parse("1"), 3)
+    assert one.episodes == bench.select(data, bench.Setting.parse("1"), 3).episodes
+    assert one.sha256 == bench.select(data, bench.Setting.parse("1"), 3).sha256
+    two = bench.select(data, bench.Setting(2), 0)
+    assert len(set(two.episodes)) == 2
+    # 1/20: the N=1 episode of the seed, rows arange(len) % 20 == 0
+    sub = bench.select(data, bench.Setting.parse("1/20"), 3)
+    assert sub.episodes == one.episodes
+    rows = np.flatnonzero(data.trajectory_ids.numpy() == one.episodes[0])
+    kept = rows[np.arange(len(rows)) % 20 == 0]
+    assert np.array_equal(sub.data.states.numpy(), data.states.numpy()[kept])
+    assert bench.Setting.parse("1/20").label == "1/20" and bench.Setting.parse("1/20").x == 0.05
+    with pytest.raises(bench.BenchError):
+        bench.select(data, bench.Setting(4), 0)  # the file has 3 episodes
