@@ -9,8 +9,8 @@ from typing import Any
 
 __all__ = ["TAGS", "RunLogger"]
 
-# The tags lfd_torch writes, and what each means (tests/test_readme.py keeps the table of docs/cli.md
-# equal to this).
+# The tags lfd_torch writes, and what each means (tests/test_readme.py keeps the table of
+# docs/cli.md equal to this).
 TAGS: dict[str, str] = {
     "loss/total": "training objective: data term + weighted constraints",
     "loss/margin": "large-margin classification loss on the expert pairs D_CE",
