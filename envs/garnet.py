@@ -254,6 +254,47 @@ class Garnet:
         """The expert's action in every state, int64 ``[S]``."""
         return self.expert_policy.argmax(-1)
 
+    def transferred(self, *, seed: int | None = None, gamma: float | None = None) -> Garnet:
+        """The target of a reward-transfer experiment (docs/spec.md section 9): the successors and
+        probabilities of the Garnet built with ``seed`` (same ``n_dims``, side, actions,
+        branching and sigma) with this Garnet's reward, and ``gamma`` instead of this Garnet's
+        discount when given. Its expert is the optimal policy of the target."""
+        if seed is None and gamma is None:
+            raise ValueError("a transfer target needs a new seed, a new gamma, or both")
+        if gamma is not None and not (math.isfinite(gamma) and 0.0 <= gamma < 1.0):
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+        if seed is not None and self.sigma is None:
+            raise ValueError(
+                "this Garnet was loaded from a file without its construction settings (sigma); "
+                "build it with make_garnet to transfer it to another seed"
+            )
+        dynamics = self.mdp
+        if seed is not None:
+            dynamics = make_garnet(
+                self.n_dims,
+                side=self.side,
+                n_actions=self.n_actions,
+                branching=self.branching,
+                sigma=self.sigma,  # type: ignore[arg-type]
+                gamma=self.gamma,
+                seed=seed,
+            ).mdp
+        mdp = TabularMDP(
+            dynamics.next_states,
+            dynamics.probs,
+            self.mdp.reward,
+            self.gamma if gamma is None else gamma,
+        )
+        return type(self)._from_mdp(
+            mdp,
+            self.coords,
+            n_dims=self.n_dims,
+            side=self.side,
+            sigma=self.sigma,
+            reward_fraction=self.reward_fraction,
+            seed=None,
+        )
+
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write the MDP and coordinates to ``mdp.npz`` atomically; return the file's path.
 

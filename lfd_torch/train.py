@@ -141,6 +141,14 @@ class TrainConfig:
         "non-expert transitions D_NE (.npz or Minari) instead of sampling --nonexpert-trajectories "
         "random-policy episodes",
     )
+    transfer_seed: int | None = _f(
+        None,
+        "also score the output on the Garnet of this seed's dynamics with the source reward "
+        "(reward transfer; an IRL reward is re-optimised there, an IL policy used as it is)",
+    )
+    transfer_gamma: float | None = _f(
+        None, "also score the output on the source dynamics with this discount (reward transfer)"
+    )
     eval_episodes: int = _f(20, "rollouts to score a policy when the env has no model")
     eval_seed: int | None = _f(
         None, "reset seed of the first evaluation episode (default: 1,000,000 + --seed)"
@@ -309,6 +317,7 @@ class Problem:
     env: Any = None
     obs_dim: int | None = None
     save_mdp: Callable[[Path], Any] | None = None
+    garnet: Any = None  # the source Garnet (Garnet runs), for transfer targets
 
 
 def _garnet_problem(cfg: TrainConfig) -> Problem:
@@ -354,6 +363,7 @@ def garnet_problem(
         mdp=garnet.mdp,
         coords=garnet.coords,
         save_mdp=garnet.save,
+        garnet=garnet,
     )
 
 
@@ -748,7 +758,29 @@ def fit_problem(
 
         scored, returns = score_policy(cfg, problem, act)
         metrics.update(scored, eval_returns=returns.tolist())
+    target = transfer_target(cfg, problem)
+    if target is not None:
+        metrics["T_transfer"] = transfer_score(target, result)
     return result, metrics
+
+
+def transfer_target(cfg: TrainConfig, problem: Problem) -> Any:
+    """The Garnet of ``--transfer-seed`` / ``--transfer-gamma`` (docs/spec.md section 9), or
+    None when the run asks for no transfer."""
+    if cfg.transfer_seed is None and cfg.transfer_gamma is None:
+        return None
+    if problem.garnet is None:
+        raise UsageError("--transfer-seed / --transfer-gamma need a Garnet run")
+    return problem.garnet.transferred(seed=cfg.transfer_seed, gamma=cfg.transfer_gamma)
+
+
+def transfer_score(target: Any, result: Any) -> float:
+    """``T'`` on the target: an IRL reward re-optimised exactly there, else the learned policy
+    used as it is (Proj and MWAL transfer their reward, not their mixture)."""
+    if result.reward is not None:
+        reward = result.reward.detach().cpu().to(torch.float64)
+        return float(normalized_error_of_reward(target.mdp, reward))
+    return float(normalized_error(target.mdp, result.policy.cpu()))
 
 
 def csi_head(cfg: TrainConfig, problem: Problem) -> str:
@@ -820,6 +852,15 @@ def check_config(cfg: TrainConfig) -> None:
         raise UsageError("--weight-decay needs --optimizer adam (the subgradient takes none)")
     if cfg.steps is not None and cfg.steps < 0:
         raise UsageError(f"--steps {cfg.steps}: must be >= 0")
+    if (cfg.transfer_seed is not None or cfg.transfer_gamma is not None) and cfg.env != GARNET_ENV:
+        raise UsageError(
+            "--transfer-seed and --transfer-gamma score a run exactly on a changed Garnet; "
+            f"--env {cfg.env} has no model to change"
+        )
+    if cfg.transfer_gamma is not None and not (
+        np.isfinite(cfg.transfer_gamma) and 0 <= cfg.transfer_gamma < 1
+    ):
+        raise UsageError(f"--transfer-gamma {cfg.transfer_gamma}: must be in [0, 1)")
     if cfg.eval_episodes < 1:
         raise UsageError(f"--eval-episodes {cfg.eval_episodes}: must be >= 1")
     if cfg.nonexpert_trajectories < 0 or cfg.nonexpert_horizon < 1:
@@ -856,6 +897,9 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
             np.save(tmp / "reward.npy", result.reward.detach().cpu().numpy())
         if problem.save_mdp is not None:
             problem.save_mdp(tmp / "mdp.npz")
+        target = transfer_target(cfg, problem)
+        if target is not None:
+            target.save(tmp / "mdp_transfer.npz")
         if result.score is not None:
             torch.save(result.score.state_dict(), tmp / "score.pt")
         if returns is not None:  # per-episode returns, in the order of the evaluation seeds
@@ -886,7 +930,7 @@ def summary_line(cfg: TrainConfig, metrics: dict[str, Any]) -> str:
         parts.append(f"T={metrics['T']:.4f}")
     if "return_mean" in metrics:
         parts.append(f"return={metrics['return_mean']:.3f}±{metrics['return_std']:.3f}")
-    for key in ("T_policy", "T_mixture"):
+    for key in ("T_policy", "T_mixture", "T_transfer"):
         if key in metrics:
             parts.append(f"{key}={metrics[key]:.4f}")
     if "train_accuracy" in metrics:

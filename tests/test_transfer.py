@@ -1,0 +1,116 @@
+"""Reward transfer on Garnets (docs/spec.md section 9): ``T_transfer`` against a dense numpy solve.
+
+The run scores its output on a changed Garnet: the successors of another seed's Garnet, or
+another discount, with the source reward. An IL policy is used as it is; an IRL reward is
+re-optimised exactly on the target. The checks rebuild ``T'`` from the run directory's files
+alone (``mdp_transfer.npz``, ``policy.npy``, ``reward.npy``) with dense linear algebra.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lfd_torch import train
+from lfd_torch.envs import make_garnet
+
+FAST = [
+    "--steps",
+    "30",
+    "--no-progress",
+    "--expert-horizon",
+    "20",
+    "--nonexpert-trajectories",
+    "50",
+]
+
+
+def _dense(npz: Path) -> tuple[np.ndarray, np.ndarray, float]:
+    with np.load(npz, allow_pickle=False) as f:
+        ns, probs, reward, gamma = f["next_states"], f["probs"], f["reward"], float(f["gamma"])
+    s, a, _ = ns.shape
+    p = np.zeros((s, a, s))
+    for i in range(s):
+        for j in range(a):
+            np.add.at(p[i, j], ns[i, j], probs[i, j])
+    return p, reward, gamma
+
+
+def _q_star(p: np.ndarray, r: np.ndarray, gamma: float) -> np.ndarray:
+    q = np.zeros_like(r)
+    for _ in range(5000):
+        new = r + gamma * p @ q.max(1)
+        if np.abs(new - q).max() < 1e-13:
+            return new
+        q = new
+    raise AssertionError("value iteration did not converge")
+
+
+def _value(p: np.ndarray, r: np.ndarray, gamma: float, pi: np.ndarray) -> np.ndarray:
+    p_pi = np.einsum("sa,sat->st", pi, p)
+    r_pi = (pi * r).sum(1)
+    return np.linalg.solve(np.eye(len(r)) - gamma * p_pi, r_pi)
+
+
+def _greedy(q: np.ndarray) -> np.ndarray:
+    tol = 1e-9 * (1 + np.abs(q).max())
+    best = q >= q.max(1, keepdims=True) - tol
+    return best / best.sum(1, keepdims=True)
+
+
+def _t(p: np.ndarray, r: np.ndarray, gamma: float, pi: np.ndarray) -> float:
+    v_e = _q_star(p, r, gamma).max(1)
+    return float(np.abs(v_e - _value(p, r, gamma, pi)).mean() / np.abs(v_e).mean())
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--algo", "rcal"],
+        ["--algo", "classif", "--no-known-dynamics"],
+        ["--algo", "tree"],
+        ["--algo", "scirl"],
+        ["--algo", "csi"],
+        ["--algo", "csi", "--no-known-dynamics"],
+        ["--algo", "mmp", "--solver-iterations", "3"],
+        ["--algo", "proj", "--solver-iterations", "3", "--no-known-dynamics"],
+    ],
+    ids=lambda f: "-".join(x.lstrip("-") for x in f if x not in ("--solver-iterations", "3")),
+)
+@pytest.mark.parametrize("change", ["seed", "gamma"])
+def test_t_transfer_equals_a_dense_recomputation(flags, change, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    extra = ["--transfer-seed", "10000"] if change == "seed" else ["--transfer-gamma", "0.99"]
+    assert train.main([*FAST, *flags, *extra, "--out", str(out)]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    p, r, gamma = _dense(out / "mdp_transfer.npz")
+    source = make_garnet(2, seed=0)
+    # the target: another seed's successors (or the same ones), the source reward, its gamma
+    np.testing.assert_array_equal(r, source.mdp.reward.numpy())
+    with np.load(out / "mdp_transfer.npz", allow_pickle=False) as f:
+        ns = f["next_states"]
+    if change == "seed":
+        np.testing.assert_array_equal(ns, make_garnet(2, seed=10000).mdp.next_states.numpy())
+        assert gamma == 0.9
+    else:
+        np.testing.assert_array_equal(ns, source.mdp.next_states.numpy())
+        assert gamma == 0.99
+    if (out / "reward.npy").exists():  # IRL: the learned reward re-optimised on the target
+        learned = np.load(out / "reward.npy", allow_pickle=False)
+        if learned.ndim == 1:
+            learned = np.repeat(learned[:, None], r.shape[1], axis=1)
+        pi = _greedy(_q_star(p, learned, gamma))
+    else:  # IL: the policy as it is
+        pi = np.load(out / "policy.npy", allow_pickle=False)
+    assert metrics["T_transfer"] == pytest.approx(_t(p, r, gamma, pi), abs=1e-8)
+
+
+def test_transfer_needs_a_garnet(tmp_path: Path, capsys) -> None:
+    rc = train.main(["--env", "CartPole-v1", "--demos", "x.npz", "--transfer-seed", "3"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "has no model to change" in err and len(err.strip().splitlines()) == 1
+    rc = train.main([*FAST, "--transfer-gamma", "1.0", "--out", str(tmp_path / "r")])
+    assert rc == 2 and "must be in [0, 1)" in capsys.readouterr().err
