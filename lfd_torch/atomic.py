@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_text"]
+__all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_text", "write_all"]
 
 
 @contextmanager
@@ -49,3 +49,18 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     with atomic_open(path, "w") as f:
         f.write(text)
     return Path(path)
+
+
+def write_all(fd: int, data: bytes) -> int:
+    """Write every byte of ``data`` to the file descriptor ``fd``: ``os.write`` may write less
+    than it is given (a full disk, a signal, a pipe), so it is called until all of ``data`` is
+    out. A write of zero bytes (no progress) raises ``OSError``; what was written before stays
+    written, and undoing it is the caller's (e.g. ``os.ftruncate`` back to the old size)."""
+    view = memoryview(data)
+    done = 0
+    while done < len(view):
+        n = os.write(fd, view[done:])
+        if n <= 0:
+            raise OSError(f"short write: {done} of {len(view)} bytes written, then none")
+        done += n
+    return done

@@ -5,6 +5,10 @@
 
 Every preset value can be overridden by a flag. Results go to ``OUT/results.jsonl`` (resumable:
 rerun the same command after a kill), then ``summary.csv``, ``fig{N}.png`` and ``claims.md``.
+
+Every argument is checked before anything is written, and one sweep at a time writes to an
+``OUT`` (it holds ``OUT/.lock``); a refusal (a bad argument, ``OUT`` in use, a different sweep
+there, a corrupt record) is one line on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -17,15 +21,37 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from lfd_torch.experiments.figures import ALGORITHMS, PRESETS, Sweep
-from lfd_torch.experiments.runner import SweepMismatch, run_sweep
+from lfd_torch.experiments.runner import (
+    CorruptResults,
+    SweepLocked,
+    SweepMismatch,
+    check_sweep,
+    check_workers,
+    run_sweep,
+    sweep_lock,
+)
 
 
-def _ints(text: str) -> tuple[int, ...]:
-    return tuple(int(x) for x in text.split(",") if x.strip())
+def _ints(text: str, flag: str = "a comma list") -> tuple[int, ...]:
+    out = []
+    for x in text.split(","):
+        if x.strip():
+            try:
+                out.append(int(x))
+            except ValueError:
+                raise ValueError(f"{flag}: {x.strip()!r} is not an integer") from None
+    return tuple(out)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (no usage block): exit code 2 as usual."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="python -m lfd_torch.experiments",
         description="Reproduce the experiment of Piot, Geist & Pietquin (TNNLS 2017), Section V.",
     )
@@ -77,11 +103,11 @@ def build_parser() -> argparse.ArgumentParser:
 def sweep_from_args(args: argparse.Namespace) -> Sweep:
     values = dict(PRESETS[args.preset])
     if args.figure != "all":
-        values["figures"] = _ints(args.figure)
+        values["figures"] = _ints(args.figure, "--figure")
     if args.algorithms:
         values["algorithms"] = tuple(a.strip() for a in args.algorithms.split(",") if a.strip())
     if args.h_grid:
-        values["h_grid"] = _ints(args.h_grid)
+        values["h_grid"] = _ints(args.h_grid, "--h-grid")
     for f in dataclasses.fields(Sweep):
         if getattr(args, f.name, None) is not None and f.name not in (
             "figures",
@@ -89,50 +115,67 @@ def sweep_from_args(args: argparse.Namespace) -> Sweep:
             "h_grid",
         ):
             values[f.name] = getattr(args, f.name)
-    return Sweep(**values).validate()
+    return check_sweep(Sweep(**values))
+
+
+def _fail(err: BaseException | str, code: int = 2) -> int:
+    text = " ".join(str(err).split())  # one line, whatever the message holds
+    print(f"error: {text}", file=sys.stderr)
+    return code
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    try:
+    try:  # every argument, before anything is written
         sweep = sweep_from_args(args)
+        check_workers(args.workers)
+        if args.address is not None and args.backend != "ray":
+            raise ValueError("--address is for --backend ray")
     except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+        return _fail(err)
     out = Path(args.out or f"runs/bridging-{args.preset}")
     if args.report_only:
         from lfd_torch.experiments.aggregate import load_records, write_report
         from lfd_torch.experiments.runner import RESULTS
 
         path = out / RESULTS
-        # read once: a running sweep keeps appending, and the count must be the report's
-        records = load_records(path) if path.exists() else []
+        # read once: a running sweep keeps appending, and the count must be the report's; no
+        # lock (it writes no records)
+        try:
+            records = load_records(path) if path.exists() else []
+        except ValueError as err:  # a corrupt line, named
+            return _fail(err)
         if not records:
-            print(f"error: no records in {path}: run the sweep first", file=sys.stderr)
-            return 2
+            return _fail(f"no records in {path}: run the sweep first")
         write_report(records, out)
         print(f"report of {len(records)} records in {path}")
         return 0
     start = time.perf_counter()
     try:
-        store = run_sweep(
-            sweep,
-            out,
-            workers=args.workers,
-            backend=args.backend,
-            address=args.address,
-            force=args.force,
-            progress=False if args.no_progress else None,
-        )
-    except SweepMismatch as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    wall = time.perf_counter() - start
-    from lfd_torch.experiments.aggregate import load_records, write_report
+        with sweep_lock(out):  # for the run and its report
+            store = run_sweep(
+                sweep,
+                out,
+                workers=args.workers,
+                backend=args.backend,
+                address=args.address,
+                force=args.force,
+                progress=False if args.no_progress else None,
+                lock=False,
+            )
+            wall = time.perf_counter() - start
+            from lfd_torch.experiments.aggregate import load_records, write_report
 
-    records = load_records(store.path)  # read once, for the report and the count
-    if not args.no_report:
-        write_report(records, out)
+            try:
+                records = load_records(store.path)  # read once, for the report and the count
+            except ValueError as err:
+                return _fail(err)
+            if not args.no_report:
+                write_report(records, out)
+    except (SweepLocked, SweepMismatch, CorruptResults) as err:
+        return _fail(err)
+    except OSError as err:  # e.g. a record that could not be written: nothing half recorded
+        return _fail(err, 1)
     figs = ",".join(str(f) for f in sweep.figures)
     print(f"figures {figs}: {len(records)} records in {store.path} | {wall:.1f}s")
     return 0

@@ -5,18 +5,29 @@ H_E of the grid samples (D_E, D_NE) and runs every algorithm on them. Its record
 algorithm x H_E) are appended to ``results.jsonl`` in a single write when the unit ends, so a
 killed sweep loses at most the units in flight; a rerun with the same arguments skips the units
 already there (and drops a unit whose records a kill cut short).
+
+A sweep holds an exclusive lock on its directory (``OUT/.lock``, with its pid in it) while it
+runs: a second sweep into the same directory is refused (:class:`SweepLocked`) before it writes
+anything. Its arguments are checked in the parent before any file is written
+(:func:`check_sweep`, the budget :data:`LIMITS`), pool workers die with the parent (a killed
+sweep leaves no worker running), and a record is appended whole or not at all.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import numbers
 import os
+import signal
 import sys
+import threading
 import time
 import zlib
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
@@ -24,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from lfd_torch.atomic import atomic_write_text
+from lfd_torch.atomic import atomic_write_text, write_all
 from lfd_torch.experiments.figures import FIGURES, Sweep, algorithm_overrides
 
 __all__ = [
@@ -35,11 +46,119 @@ __all__ = [
     "ResultStore",
     "run_sweep",
     "SweepMismatch",
+    "SweepLocked",
+    "CorruptResults",
+    "LIMITS",
+    "check_sweep",
+    "check_workers",
+    "sweep_lock",
     "LogProgress",
 ]
 
 RESULTS = "results.jsonl"
 SWEEP_FILE = "sweep.json"
+LOCK_FILE = ".lock"
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: no directory lock
+    fcntl = None  # type: ignore[assignment]
+
+LIMITS: dict[str, int] = {
+    # transitions of one data set: L_E x max(H_E) expert ones, L_NE x H_NE uniform ones (each)
+    "transitions": 10**7,
+    # units of a sweep: figures x n_garnets x n_datasets
+    "units": 10**7,
+    # values of the H_E grid
+    "h_grid": 100,
+    # steps, boost_steps and solver_iterations (each)
+    "iterations": 10**6,
+    "boost_depth": 64,
+    "workers": 1024,
+    "seed": 2**63 - 1,
+}
+"""The budget a sweep's arguments must stay within (:func:`check_sweep`): far above the
+paper's protocol (1,000 transitions a data set, 5,000 units, 300 steps), low enough that a typo
+(``--l-ne 1000000000``) is an error at once instead of a worker that runs out of memory."""
+
+
+def _integer(name: str, value: Any, low: int, high: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{name} must be an integer, got {value!r}")
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}, got {value}")
+    if value > high:
+        raise ValueError(f"{name} must be <= {high} (the budget runner.LIMITS), got {value}")
+    return int(value)
+
+
+def check_sweep(sweep: Sweep) -> Sweep:
+    """``sweep`` if every argument is usable, else ``ValueError`` with one line saying which:
+    finite numbers, ``gamma`` in [0, 1), counts >= 1, sizes within :data:`LIMITS`, known
+    figures and algorithms, no value twice. Runs in the parent before any file is written (the
+    workers would find the same faults one unit at a time, after ``sweep.json`` is written)."""
+    gamma = sweep.gamma
+    if isinstance(gamma, bool) or not isinstance(gamma, numbers.Real):
+        raise ValueError(f"--gamma must be a number, got {gamma!r}")
+    if not math.isfinite(gamma) or not 0.0 <= gamma < 1.0:
+        raise ValueError(f"--gamma must be a finite number in [0, 1), got {gamma}")
+    top = LIMITS["iterations"]
+    for name, value, low, high in (
+        ("--n-garnets", sweep.n_garnets, 1, LIMITS["units"]),
+        ("--n-datasets", sweep.n_datasets, 1, LIMITS["units"]),
+        ("--l-e", sweep.l_e, 1, LIMITS["transitions"]),
+        ("--l-ne", sweep.l_ne, 1, LIMITS["transitions"]),
+        ("--h-ne", sweep.h_ne, 1, LIMITS["transitions"]),
+        ("--steps", sweep.steps, 1, top),
+        ("--boost-steps", sweep.boost_steps, 1, top),
+        ("--solver-iterations", sweep.solver_iterations, 1, top),
+        ("--boost-depth", sweep.boost_depth, 1, LIMITS["boost_depth"]),
+        ("--seed", sweep.seed, 0, LIMITS["seed"]),
+    ):
+        _integer(name, value, low, high)
+    grid = tuple(sweep.h_grid)
+    if not grid:
+        raise ValueError("--h-grid needs at least one H_E value")
+    if len(grid) > LIMITS["h_grid"]:
+        raise ValueError(f"--h-grid has {len(grid)} values, over the budget of {LIMITS['h_grid']}")
+    for h in grid:
+        _integer("every H_E of --h-grid", h, 2, LIMITS["transitions"])
+    for name, values in (("--figure", sweep.figures), ("--algorithms", sweep.algorithms)):
+        if not values:
+            raise ValueError(f"{name} names nothing")
+    for name, values in (
+        ("--figure", sweep.figures),
+        ("--algorithms", sweep.algorithms),
+        ("--h-grid", grid),
+    ):
+        twice = sorted({v for v in values if list(values).count(v) > 1}, key=str)
+        if twice:
+            raise ValueError(f"{name} names {', '.join(map(str, twice))} more than once")
+    for name, size in (
+        ("L_E x max(H_E)", sweep.l_e * max(grid)),
+        ("L_NE x H_NE", sweep.l_ne * sweep.h_ne),
+    ):
+        if size > LIMITS["transitions"]:
+            raise ValueError(
+                f"{name} = {size} transitions a data set, over the budget of "
+                f"{LIMITS['transitions']} (runner.LIMITS)"
+            )
+    sweep.validate()  # known figures and algorithms, H_E >= 2
+    units = len(sweep.figures) * sweep.n_garnets * sweep.n_datasets
+    if units > LIMITS["units"]:
+        raise ValueError(
+            f"figures x n_garnets x n_datasets = {units} units, over the budget of "
+            f"{LIMITS['units']} (runner.LIMITS)"
+        )
+    return sweep
+
+
+def check_workers(workers: int | None) -> int | None:
+    """``workers`` if None (the cores) or an integer in [1, LIMITS['workers']], else
+    ``ValueError``."""
+    if workers is not None:
+        _integer("--workers", workers, 1, LIMITS["workers"])
+    return workers
 
 
 @dataclass(frozen=True, order=True)
@@ -219,21 +338,96 @@ class SweepMismatch(Exception):
     """The output directory holds a different sweep."""
 
 
+class SweepLocked(Exception):
+    """Another sweep holds the output directory's lock (``pid``: its process, None if unread)."""
+
+    def __init__(self, out: Path, pid: int | None) -> None:
+        who = f"pid {pid}" if pid is not None else "a process whose pid could not be read"
+        super().__init__(
+            f"{out} is in use by another sweep ({who}, lock {out / LOCK_FILE}); wait for it to "
+            "end or use another --out"
+        )
+        self.out, self.pid = out, pid
+
+
+class CorruptResults(ValueError):
+    """``results.jsonl`` or ``sweep.json`` holds something that is not a record of the runner
+    (the message names the file and line)."""
+
+
+def _lock_holder(fd: int) -> int | None:
+    """The pid the lock's holder wrote in the lock file; None if it has not (yet)."""
+    deadline = time.monotonic() + 1.0
+    while True:  # the holder writes its pid just after it takes the lock
+        text = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
+        if text.isdigit():
+            return int(text)
+        if time.monotonic() > deadline:
+            return None
+        time.sleep(0.02)
+
+
+@contextmanager
+def sweep_lock(out: Path) -> Iterator[Path]:
+    """Hold the exclusive lock on the sweep directory ``out`` (created if missing) for the
+    ``with`` block: ``flock(LOCK_EX | LOCK_NB)`` on ``out/.lock``, which then holds this
+    process's pid. Raises :class:`SweepLocked` (naming the holder's pid) at once if another
+    process holds it; nothing is written then. The lock goes with the process (a killed sweep
+    leaves none behind); the file stays, empty, when the block ends. Without ``fcntl`` (not
+    POSIX) there is no lock."""
+    out = Path(out)
+    if fcntl is None:
+        yield out
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise SweepLocked(out, _lock_holder(fd)) from None
+        os.ftruncate(fd, 0)
+        write_all(fd, f"{os.getpid()}\n".encode())
+        try:
+            yield out
+        finally:
+            os.ftruncate(fd, 0)  # no holder; the lock itself goes with the close
+    finally:
+        os.close(fd)
+
+
 class ResultStore:
     """``results.jsonl`` + ``sweep.json`` in one directory.
 
-    Appends are one ``os.write`` of whole lines on an ``O_APPEND`` file followed by ``fsync``;
-    on open, a truncated last line (a kill mid-write) and units with missing records are dropped
-    by an atomic rewrite, so every unit is either wholly there or absent.
+    Appends are whole lines written on an ``O_APPEND`` file (``os.write`` until every byte is
+    out) followed by ``fsync``; a write that fails is cut back off the file and raises, so no
+    unit is recorded half. On open, a truncated last line (a kill mid-write) and units with
+    missing records are dropped by an atomic rewrite, so every unit is either wholly there or
+    absent; any other line that is not a record raises :class:`CorruptResults` naming it, before
+    anything is written.
     """
 
     def __init__(self, out: Path, sweep: Sweep, *, force: bool = False) -> None:
         self.out, self.sweep, self.hash = out, sweep, sweep.config_hash()
+        self.path = out / RESULTS
+        self.per_unit = len(sweep.h_grid) * len(sweep.algorithms)
         out.mkdir(parents=True, exist_ok=True)
         meta = out / SWEEP_FILE
         old: dict[str, Any] = {}
         if meta.exists():
-            old = json.loads(meta.read_text())
+            try:
+                old = json.loads(meta.read_text())
+                if not isinstance(old, dict):
+                    raise ValueError(f"a JSON {type(old).__name__}, not an object")
+            except ValueError as err:
+                if not force:
+                    why = err.msg if isinstance(err, json.JSONDecodeError) else str(err)
+                    raise CorruptResults(
+                        f"{meta}: not a sweep file ({why}); fix it, use another --out, or "
+                        "--force to start over"
+                    ) from None
+                old = {}
             if old.get("hash") != self.hash:
                 if not force:
                     raise SweepMismatch(
@@ -241,7 +435,9 @@ class ResultStore:
                         f"{self.hash}); use another --out, the same arguments, or --force to "
                         "start over"
                     )
-                (out / RESULTS).unlink(missing_ok=True)
+                self.path.unlink(missing_ok=True)
+        # read the records before writing anything: a corrupt line stops here
+        records, rewrite = self._read()
         # the code that writes records: a resumed sweep whose code changed is warned about
         # (its arguments are the same, so its hash is; its numbers may not be)
         commits = [] if force else list(old.get("commits", []))
@@ -259,13 +455,13 @@ class ResultStore:
             meta,
             json.dumps({"hash": self.hash, "sweep": sweep.to_json(), "commits": commits}, indent=2),
         )
-        self.path = out / RESULTS
-        self.per_unit = len(sweep.h_grid) * len(sweep.algorithms)
-        self.done = self._recover()
+        self.done = self._recover(records, rewrite)
 
-    def _recover(self) -> set[tuple[int, int, int]]:
+    def _read(self) -> tuple[list[dict[str, Any]], bool]:
+        """The records of ``results.jsonl`` and whether its text needs a rewrite (a truncated
+        last line); :class:`CorruptResults` for any other line that is not a record."""
         if not self.path.exists():
-            return set()
+            return [], False
         text = self.path.read_text()
         lines = text.split("\n")
         records = []
@@ -273,27 +469,58 @@ class ResultStore:
             if not line.strip():
                 continue
             try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError:
+                rec = json.loads(line)
+            except json.JSONDecodeError as err:
                 if i == len(lines) - 1:
                     continue  # a kill cut the last write short
-                raise ValueError(f"{self.path}:{i + 1}: corrupt record") from None
+                raise CorruptResults(
+                    f"{self.path}:{i + 1}: corrupt record ({err.msg}); fix or delete that line"
+                ) from None
+            if not isinstance(rec, dict):
+                raise CorruptResults(
+                    f"{self.path}:{i + 1}: expected a JSON object, got {type(rec).__name__}; "
+                    "fix or delete that line"
+                )
+            missing = [k for k in ("figure", "garnet", "dataset") if k not in rec]
+            if missing:
+                raise CorruptResults(
+                    f"{self.path}:{i + 1}: record lacks {', '.join(missing)}; fix or delete "
+                    "that line"
+                )
+            records.append(rec)
+        return records, bool(text) and not text.endswith("\n")
+
+    def _recover(self, records: list[dict[str, Any]], rewrite: bool) -> set[tuple[int, int, int]]:
         counts: dict[tuple[int, int, int], int] = {}
         for r in records:
             k = (r["figure"], r["garnet"], r["dataset"])
             counts[k] = counts.get(k, 0) + 1
         done = {k for k, c in counts.items() if c == self.per_unit}
         kept = [r for r in records if (r["figure"], r["garnet"], r["dataset"]) in done]
-        if len(kept) != len(records) or (text and not text.endswith("\n")):
+        if len(kept) != len(records) or rewrite:
             atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in kept))
         return done
 
     def append(self, records: list[dict[str, Any]]) -> None:
+        """Append ``records`` whole: on a failed (or short, then stuck) write or fsync the file
+        is cut back to its size before, and ``OSError`` is raised."""
         blob = "".join(json.dumps(r) + "\n" for r in records).encode()
         fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         try:
-            os.write(fd, blob)
-            os.fsync(fd)
+            size = os.fstat(fd).st_size  # one writer (the lock): the end stays here
+            try:
+                write_all(fd, blob)
+                os.fsync(fd)
+            except OSError as err:
+                try:
+                    os.ftruncate(fd, size)
+                    os.fsync(fd)
+                except OSError:
+                    pass  # the next open drops the partial unit
+                raise OSError(
+                    f"could not append {len(records)} records to {self.path} ({err}); the "
+                    "unit is not recorded: rerun to resume"
+                ) from err
         finally:
             os.close(fd)
 
@@ -370,13 +597,37 @@ def run_sweep(
     force: bool = False,
     progress: bool | None = None,
     on_unit: Callable[[Unit], None] | None = None,
+    lock: bool = True,
 ) -> ResultStore:
     """Run every unit of ``sweep`` not yet in ``out/results.jsonl``.
 
     ``progress``: None (default) shows a tqdm bar when stderr is a terminal and
     :class:`LogProgress` lines otherwise; True always the bar, False nothing.
+
+    The arguments are checked first (:func:`check_sweep`, :func:`check_workers`: ``ValueError``,
+    nothing written); then ``out`` is locked for the run (:func:`sweep_lock`: another sweep
+    there raises :class:`SweepLocked`). ``lock=False`` is for a caller that holds the lock.
     """
-    sweep.validate()
+    check_sweep(sweep)
+    check_workers(workers)
+    if backend not in ("local", "ray"):
+        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    if lock:
+        with sweep_lock(out):
+            return _run_sweep(sweep, Path(out), workers, backend, address, force, progress, on_unit)
+    return _run_sweep(sweep, Path(out), workers, backend, address, force, progress, on_unit)
+
+
+def _run_sweep(
+    sweep: Sweep,
+    out: Path,
+    workers: int | None,
+    backend: str,
+    address: str | None,
+    force: bool,
+    progress: bool | None,
+    on_unit: Callable[[Unit], None] | None,
+) -> ResultStore:
     store = ResultStore(out, sweep, force=force)
     todo = [u for u in units_of(sweep) if u.key not in store.done]
     total = len(units_of(sweep))
@@ -389,14 +640,44 @@ def run_sweep(
     try:
         if backend == "ray":
             _run_ray(sweep, store, todo, address, bar, on_unit)
-        elif backend == "local":
-            _run_local(sweep, store, todo, workers, bar, on_unit)
         else:
-            raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+            _run_local(sweep, store, todo, workers, bar, on_unit)
     finally:
         bar.close()
     store.seconds = time.perf_counter() - start  # type: ignore[attr-defined]
     return store
+
+
+def _watch_parent(parent: int, interval: float = 0.5) -> None:
+    while os.getppid() == parent:
+        time.sleep(interval)
+    os._exit(1)  # reparented: the sweep is gone
+
+
+def _die_with_parent(parent: int) -> None:
+    """Pool worker initializer: the worker dies with the sweep process ``parent``, killed or
+    not (a worker blocks on the task queue forever otherwise, and runs its unit for nothing).
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, then a check that ``parent`` did not die
+    before it. Elsewhere (or if prctl fails) a daemon thread that polls ``os.getppid()`` and
+    exits when it changes. The signal follows the parent *thread* that started the worker: the
+    sweep submits (and the pool starts workers) from the thread that runs :func:`run_sweep`,
+    which outlives the pool.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) != 0:  # 1: PR_SET_PDEATHSIG
+                raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
+        except (OSError, AttributeError):
+            pass  # the watch thread below
+        else:
+            if os.getppid() != parent:  # the parent died before the prctl
+                os._exit(1)
+            return
+    threading.Thread(target=_watch_parent, args=(parent,), name="parent-watch", daemon=True).start()
 
 
 def _run_local(
@@ -415,25 +696,36 @@ def _run_local(
             if on_unit:
                 on_unit(unit)
         return
-    # spawn: workers start clean (no inherited OpenMP state); one torch thread each
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    # spawn: workers start clean (no inherited OpenMP state, nor the lock's descriptor); one
+    # torch thread each; they die with this process
+    with ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=get_context("spawn"),
+        initializer=_die_with_parent,
+        initargs=(os.getpid(),),
+    ) as pool:
         pending: dict[Future, Unit] = {}
         queue = iter(todo)
-        for unit in queue:
-            pending[pool.submit(run_unit, sweep, unit, store.hash)] = unit
-            if len(pending) >= 2 * workers:
-                break
-        while pending:
-            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in finished:
-                unit = pending.pop(fut)
-                store.append(fut.result())
-                bar.update(1)
-                if on_unit:
-                    on_unit(unit)
-                nxt = next(queue, None)
-                if nxt is not None:
-                    pending[pool.submit(run_unit, sweep, nxt, store.hash)] = nxt
+        try:
+            for unit in queue:
+                pending[pool.submit(run_unit, sweep, unit, store.hash)] = unit
+                if len(pending) >= 2 * workers:
+                    break
+            while pending:
+                finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    unit = pending.pop(fut)
+                    store.append(fut.result())
+                    bar.update(1)
+                    if on_unit:
+                        on_unit(unit)
+                    nxt = next(queue, None)
+                    if nxt is not None:
+                        pending[pool.submit(run_unit, sweep, nxt, store.hash)] = nxt
+        except BaseException:
+            for fut in pending:  # a failed unit or write: stop, do not wait for the queue
+                fut.cancel()
+            raise
 
 
 def _run_ray(
