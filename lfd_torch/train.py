@@ -149,6 +149,14 @@ class TrainConfig:
     transfer_gamma: float | None = _f(
         None, "also score the output on the source dynamics with this discount (reward transfer)"
     )
+    reoptimise: bool | None = _f(
+        None,
+        "re-optimise a learned reward with stable-baselines3's DQN on the env and report the "
+        "agent's true return (default: on for CSI on an env without a model; the rl extra)",
+    )
+    rl_steps: int | None = _f(
+        None, "DQN's environment steps for --reoptimise (default: rl-zoo3's for the task)"
+    )
     eval_episodes: int = _f(20, "rollouts to score a policy when the env has no model")
     eval_seed: int | None = _f(
         None, "reset seed of the first evaluation episode (default: 1,000,000 + --seed)"
@@ -211,7 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     for f in dataclasses.fields(TrainConfig):
         flag = "--" + f.name.replace("_", "-")
         kwargs: dict[str, Any] = {"help": f.metadata["help"], "default": f.default}
-        if f.type in ("bool",) and f.name not in ("no_progress", "force"):
+        if f.type in ("bool", "bool | None") and f.name not in ("no_progress", "force"):
             kwargs["action"] = argparse.BooleanOptionalAction
         elif f.name in ("no_progress", "force"):
             kwargs["action"] = "store_true"
@@ -406,6 +414,24 @@ def _load_demos(path: str, n_states: int | None, n_actions: int) -> Transitions:
     return load_demos(path, n_states, n_actions)
 
 
+def make_env(cfg: TrainConfig) -> Any:
+    """``gym.make(--env, **--env-kwargs)``, every failure one :class:`UsageError`."""
+    import gymnasium as gym
+
+    import lfd_torch.envs  # noqa: F401  (registers lfd/ ids)
+
+    try:
+        kwargs = json.loads(cfg.env_kwargs) if cfg.env_kwargs.strip() else {}
+    except json.JSONDecodeError as err:
+        raise UsageError(f"--env-kwargs {cfg.env_kwargs!r} is not JSON ({err})") from err
+    if not isinstance(kwargs, dict):
+        raise UsageError(f"--env-kwargs must be a JSON object, got {cfg.env_kwargs!r}")
+    try:
+        return gym.make(cfg.env, **kwargs)
+    except Exception as err:  # gymnasium raises several types for unknown or broken ids
+        raise UsageError(f"--env {cfg.env}: cannot make it ({err})") from err
+
+
 def _env_problem(cfg: TrainConfig) -> Problem:
     import gymnasium as gym
 
@@ -415,16 +441,7 @@ def _env_problem(cfg: TrainConfig) -> Problem:
         raise UsageError(
             f"--env {cfg.env} needs --demos FILE.npz or a Minari dataset (expert Transitions)"
         )
-    try:
-        kwargs = json.loads(cfg.env_kwargs) if cfg.env_kwargs.strip() else {}
-    except json.JSONDecodeError as err:
-        raise UsageError(f"--env-kwargs {cfg.env_kwargs!r} is not JSON ({err})") from err
-    if not isinstance(kwargs, dict):
-        raise UsageError(f"--env-kwargs must be a JSON object, got {cfg.env_kwargs!r}")
-    try:
-        env = gym.make(cfg.env, **kwargs)
-    except Exception as err:  # gymnasium raises several types for unknown or broken ids
-        raise UsageError(f"--env {cfg.env}: cannot make it ({err})") from err
+    env = make_env(cfg)
     if not isinstance(env.action_space, gym.spaces.Discrete):
         raise UsageError(f"--env {cfg.env}: needs a Discrete action space, has {env.action_space}")
     obs = env.observation_space
@@ -507,15 +524,20 @@ def make_features(cfg: TrainConfig, problem: Problem) -> StateFeatures:
 
 def make_score(cfg: TrainConfig, features: StateFeatures, n_actions: int) -> ScoreFunction:
     if cfg.score == "mlp":
-        try:
-            hidden = tuple(int(h) for h in cfg.hidden.split(",") if h.strip())
-        except ValueError as err:
-            raise UsageError(f"--hidden {cfg.hidden!r}: expected widths like 64,64") from err
-        if hidden and min(hidden) < 1:
-            raise UsageError(f"--hidden {cfg.hidden!r}: every width must be >= 1, e.g. 64,64")
+        hidden = _hidden(cfg)
         generator = torch.Generator().manual_seed(cfg.seed)
         return MLPScore(features, n_actions, hidden=hidden, generator=generator)
     return LinearScore(features, n_actions)
+
+
+def _hidden(cfg: TrainConfig) -> tuple[int, ...]:
+    try:
+        hidden = tuple(int(h) for h in cfg.hidden.split(",") if h.strip())
+    except ValueError as err:
+        raise UsageError(f"--hidden {cfg.hidden!r}: expected widths like 64,64") from err
+    if hidden and min(hidden) < 1:
+        raise UsageError(f"--hidden {cfg.hidden!r}: every width must be >= 1, e.g. 64,64")
+    return hidden
 
 
 def _tree_input(problem: Problem) -> StateFeatures:
@@ -536,7 +558,7 @@ def make_trainer(
     refitting it: CSI's step 1, or linear RCAL's Classif warm start."""
     import lfd_torch.trainers as T
 
-    tabular_only = cfg.algo in ("csi", "scirl", *TRAJECTORY_MATCHING) or cfg.score == "boosted"
+    tabular_only = cfg.algo in ("scirl", *TRAJECTORY_MATCHING) or cfg.score == "boosted"
     if problem.obs_dim is not None and tabular_only:
         what = "--score boosted" if cfg.score == "boosted" else f"--algo {cfg.algo}"
         raise UsageError(
@@ -614,11 +636,19 @@ def make_trainer(
     head = csi_head(cfg, problem)
     if head == "exact" and not (cfg.known_dynamics and problem.mdp is not None):
         raise UsageError("--csi-head exact needs the model: use --known-dynamics on a model env")
+    if problem.obs_dim is not None and head != "mlp":
+        raise UsageError(
+            f"--csi-head {head}: on vector observations CSI's reward is the MLP head (mlp)"
+        )
     head_input = _tree_input(problem) if head == "tree" else make_features(cfg, problem)
+    head_kwargs: dict[str, Any] = {}
+    if head == "mlp" and problem.obs_dim is not None:
+        head_kwargs["hidden"] = _hidden(cfg)
     return T.CSITrainer(
         score_trainer=score_learner(cfg.csi_score),
         head=head,
         features=head_input,
+        head_kwargs=head_kwargs,
         heuristic=cfg.csi_heuristic,
         step1=step1 if cfg.algo == "csi" else None,
         **common,
@@ -761,7 +791,37 @@ def fit_problem(
     target = transfer_target(cfg, problem)
     if target is not None:
         metrics["T_transfer"] = transfer_score(target, result)
+    if result.reward_model is not None and reoptimises(cfg, problem):
+        # the reward scored without a model: re-optimised by an RL agent, its true return
+        from lfd_torch.rewards import reoptimise
+
+        start = time.perf_counter()
+        agent = reoptimise(
+            lambda: make_env(cfg),
+            result.reward_model,
+            task=cfg.env,
+            steps=cfg.rl_steps,
+            seed=cfg.seed,
+        )
+        metrics["rl_seconds"] = time.perf_counter() - start
+
+        def agent_act(obs: Any) -> int:
+            return int(agent.predict(obs, deterministic=True)[0]) + int(
+                problem.env.action_space.start
+            )
+
+        returns = rollout_returns(problem.env, agent_act, cfg.eval_episodes, eval_seed(cfg))
+        metrics["reward_return_mean"] = float(returns.mean())
+        metrics["reward_return_std"] = float(returns.std())
     return result, metrics
+
+
+def reoptimises(cfg: TrainConfig, problem: Problem) -> bool:
+    """Whether the run re-optimises its learned reward with DQN: ``--reoptimise``, by default
+    for CSI on an env without a model."""
+    if cfg.reoptimise is not None:
+        return cfg.reoptimise
+    return cfg.algo == "csi" and problem.mdp is None and problem.env is not None
 
 
 def transfer_target(cfg: TrainConfig, problem: Problem) -> Any:
@@ -788,6 +848,8 @@ def csi_head(cfg: TrainConfig, problem: Problem) -> str:
     ``ridge``."""
     if cfg.csi_head is not None:
         return cfg.csi_head
+    if problem.obs_dim is not None:
+        return "mlp"  # vector observations: the reward is an MLP over them
     return "exact" if cfg.known_dynamics and problem.mdp is not None else "ridge"
 
 
@@ -861,6 +923,17 @@ def check_config(cfg: TrainConfig) -> None:
         np.isfinite(cfg.transfer_gamma) and 0 <= cfg.transfer_gamma < 1
     ):
         raise UsageError(f"--transfer-gamma {cfg.transfer_gamma}: must be in [0, 1)")
+    if cfg.rl_steps is not None and cfg.rl_steps < 1:
+        raise UsageError(f"--rl-steps {cfg.rl_steps}: must be >= 1")
+    if cfg.reoptimise or (cfg.reoptimise is None and cfg.algo == "csi" and cfg.env != GARNET_ENV):
+        import importlib.util
+
+        if importlib.util.find_spec("stable_baselines3") is None:
+            from lfd_torch.rewards import RL_EXTRA_MESSAGE
+
+            raise UsageError(
+                f"{RL_EXTRA_MESSAGE}; or pass --no-reoptimise to keep the reward unscored"
+            )
     if cfg.eval_episodes < 1:
         raise UsageError(f"--eval-episodes {cfg.eval_episodes}: must be >= 1")
     if cfg.nonexpert_trajectories < 0 or cfg.nonexpert_horizon < 1:
@@ -902,6 +975,8 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
             target.save(tmp / "mdp_transfer.npz")
         if result.score is not None:
             torch.save(result.score.state_dict(), tmp / "score.pt")
+        if result.reward_model is not None:
+            result.reward_model.save(tmp / "reward.pt")
         if returns is not None:  # per-episode returns, in the order of the evaluation seeds
             np.save(tmp / "eval_returns.npy", np.asarray(returns, dtype=np.float64))
         if "T" in metrics:
@@ -930,6 +1005,9 @@ def summary_line(cfg: TrainConfig, metrics: dict[str, Any]) -> str:
         parts.append(f"T={metrics['T']:.4f}")
     if "return_mean" in metrics:
         parts.append(f"return={metrics['return_mean']:.3f}±{metrics['return_std']:.3f}")
+    if "reward_return_mean" in metrics:
+        m, s = metrics["reward_return_mean"], metrics["reward_return_std"]
+        parts.append(f"reward re-optimised: return={m:.3f}±{s:.3f}")
     for key in ("T_policy", "T_mixture", "T_transfer"):
         if key in metrics:
             parts.append(f"{key}={metrics[key]:.4f}")

@@ -294,7 +294,6 @@ def test_sigterm_removes_the_hidden_run_directory(tmp_path: Path) -> None:
     "flags",
     [
         ["--algo", "scirl"],
-        ["--algo", "csi"],
         ["--algo", "mmp"],
         ["--algo", "rcal", "--score", "boosted"],
     ],

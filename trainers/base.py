@@ -150,6 +150,9 @@ class FitResult:
     # policy of an IRL score function, "_mixture_stationary" for the state-wise average of the
     # Proj / MWAL iterates, "_solver" for MMP's last solve (for IRL, T is the reward's)
     policy_suffix: str = ""
+    # a reward as a module, where there is no [S, A] table: CSI's regression head on vector
+    # observations (a :class:`~lfd_torch.rewards.RewardNetwork`)
+    reward_model: nn.Module | None = None
 
 
 class NormalizedSubgradient(torch.optim.Optimizer):

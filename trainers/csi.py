@@ -126,9 +126,10 @@ def csi_targets(
     states, actions, targets = d_r.states, d_r.actions, r
     if heuristic:
         d_e, n_a = batch.expert, batch.n_actions
-        others = torch.arange(n_a).expand(len(d_e), n_a)
+        others = torch.arange(n_a, device=d_e.actions.device).expand(len(d_e), n_a)
         mask = others != d_e.actions.unsqueeze(-1)
-        extra_s = d_e.states.unsqueeze(-1).expand(-1, n_a)[mask]
+        # [N_E, A, *state shape]: each expert state once per action (indices or observations)
+        extra_s = d_e.states.unsqueeze(1).expand(len(d_e), n_a, *d_e.states.shape[1:])[mask]
         extra_a = others[mask]
         states = torch.cat([states, extra_s])
         actions = torch.cat([actions, extra_a])
@@ -198,8 +199,10 @@ class CSITrainer(Trainer):
         return kinds[self.head](self.features, n_actions, **kwargs)
 
     def finish(self, score: nn.Module | None, batch: Batch, mdp: TabularMDP | None) -> FitResult:
-        if score is None or batch.n_states is None:
-            raise ValueError("CSI needs a score function and a tabular problem (n_states)")
+        if score is None:
+            raise ValueError("CSI needs a score function from its step 1")
+        if batch.n_states is None:
+            return self._finish_continuous(score, batch)
         all_states = torch.arange(batch.n_states, device=batch.expert.states.device)
         if self.head == "exact":
             if mdp is None:
@@ -221,4 +224,31 @@ class CSITrainer(Trainer):
             reward=reward.detach(),
             policy_suffix="_policy",
             metrics={f"step1_{k}": v for k, v in self.step1_metrics.items() if k == "seconds"},
+        )
+
+    def _finish_continuous(self, score: nn.Module, batch: Batch) -> FitResult:
+        """Vector observations: no reward table, the MLP head itself is the reward
+        (``result.reward_model``, a :class:`~lfd_torch.rewards.RewardNetwork`)."""
+        from lfd_torch.features import ObservationFeatures
+        from lfd_torch.rewards import RewardNetwork
+
+        if self.head != "mlp" or not isinstance(self.features, ObservationFeatures):
+            raise ValueError(
+                "CSI on vector observations regresses J*Q with the MLP head over the "
+                "observations: head='mlp', features=ObservationFeatures(obs_dim)"
+            )
+        states, actions, targets = csi_targets(score, batch, heuristic=self.heuristic)
+        head = self._make_head(batch.n_actions).fit(states, actions, targets)
+        assert isinstance(head, MLPHead)
+        with torch.no_grad():
+            fitted = head.predict(states).gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+        return FitResult(
+            score=score,
+            policy=None,
+            reward_model=RewardNetwork(head.net),
+            policy_suffix="_policy",
+            metrics={
+                **{f"step1_{k}": v for k, v in self.step1_metrics.items() if k == "seconds"},
+                "head_rmse": float((fitted - targets.to(torch.float64)).pow(2).mean().sqrt()),
+            },
         )

@@ -1,0 +1,212 @@
+"""Learned rewards on continuous tasks: the network, a Gymnasium wrapper, and re-optimisation.
+
+CSI's step 2 on vector observations is an MLP regression head: ``R(s, a)`` is the ``a``-th
+output of a network over the observation. :class:`RewardNetwork` is that head as a module with a
+documented input, ``forward(obs [N, obs_dim], action_onehot [N, A]) -> [N]``, saved as
+``reward.pt`` (a dict of tensors and plain values, loadable with ``torch.load(path,
+weights_only=True)``). :class:`LearnedReward` is a ``gymnasium.Wrapper`` that replaces the env's
+reward by the network's, so that any RL agent can re-optimise it; :func:`reoptimise` does that
+with stable-baselines3's DQN and rl-zoo3's hyperparameters for the task (the ``rl`` extra), and
+scores the agent's greedy policy by the env's true return (docs/spec.md section 10).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from lfd_torch.atomic import atomic_open
+from lfd_torch.features import ObservationFeatures
+from lfd_torch.scores import MLPScore
+
+__all__ = ["RL_EXTRA_MESSAGE", "DQN_HYPERPARAMS", "LearnedReward", "RewardNetwork", "reoptimise"]
+
+FORMAT = "lfd_torch.reward/1"
+RL_EXTRA_MESSAGE = (
+    "re-optimising a learned reward needs the rl extra (stable-baselines3): "
+    'pip install "lfd_torch[rl]"'
+)
+
+# rl-zoo3's DQN hyperparameters (hyperparams/dqn.yml of rl-zoo3 2.9) for the control tasks
+DQN_HYPERPARAMS: dict[str, dict[str, Any]] = {
+    "CartPole-v1": dict(
+        n_timesteps=50_000,
+        learning_rate=2.3e-3,
+        batch_size=64,
+        buffer_size=100_000,
+        learning_starts=1000,
+        gamma=0.99,
+        target_update_interval=10,
+        train_freq=256,
+        gradient_steps=128,
+        exploration_fraction=0.16,
+        exploration_final_eps=0.04,
+        net_arch=[256, 256],
+    ),
+    "Acrobot-v1": dict(
+        n_timesteps=100_000,
+        learning_rate=6.3e-4,
+        batch_size=128,
+        buffer_size=50_000,
+        learning_starts=0,
+        gamma=0.99,
+        target_update_interval=250,
+        train_freq=4,
+        gradient_steps=-1,
+        exploration_fraction=0.12,
+        exploration_final_eps=0.1,
+        net_arch=[256, 256],
+    ),
+    "MountainCar-v0": dict(
+        n_timesteps=120_000,
+        learning_rate=4e-3,
+        batch_size=128,
+        buffer_size=10_000,
+        learning_starts=1000,
+        gamma=0.98,
+        target_update_interval=600,
+        train_freq=16,
+        gradient_steps=8,
+        exploration_fraction=0.2,
+        exploration_final_eps=0.07,
+        net_arch=[256, 256],
+    ),
+    "LunarLander-v3": dict(
+        n_timesteps=100_000,
+        learning_rate=6.3e-4,
+        batch_size=128,
+        buffer_size=50_000,
+        learning_starts=0,
+        gamma=0.99,
+        target_update_interval=250,
+        train_freq=4,
+        gradient_steps=-1,
+        exploration_fraction=0.12,
+        exploration_final_eps=0.1,
+        net_arch=[256, 256],
+    ),
+}
+"""Used for a task of this table; any other task gets CartPole's."""
+
+
+class RewardNetwork(nn.Module):
+    """``R(s, a) = net(s)[a]``: an MLP over the observation with one output per action.
+
+    ``forward(obs, action_onehot)`` takes observations ``[N, obs_dim]`` and one-hot actions
+    ``[N, A]`` and returns the rewards ``[N]`` (float64); :meth:`table` gives every action's
+    reward ``[N, A]``.
+    """
+
+    def __init__(self, net: MLPScore) -> None:
+        super().__init__()
+        if not isinstance(net.features, ObservationFeatures):
+            raise TypeError("RewardNetwork needs an MLP over ObservationFeatures")
+        self.net = net
+        self.obs_dim, self.n_actions = net.features.dim, net.n_actions
+        self.hidden = [m.out_features for m in net.net if isinstance(m, nn.Linear)][:-1]
+
+    @classmethod
+    def build(cls, obs_dim: int, n_actions: int, hidden: Sequence[int] = (64, 64)) -> RewardNetwork:
+        return cls(MLPScore(ObservationFeatures(obs_dim), n_actions, hidden=tuple(hidden)))
+
+    def table(self, obs: Tensor) -> Tensor:
+        return self.net(torch.as_tensor(obs).reshape(-1, self.obs_dim).to(torch.float64)).to(
+            torch.float64
+        )
+
+    def forward(self, obs: Tensor, action_onehot: Tensor) -> Tensor:
+        return (self.table(obs) * action_onehot.to(torch.float64)).sum(-1)
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """``reward.pt``: the architecture and the weights, nothing pickled (written atomically)."""
+        payload = {
+            "format": FORMAT,
+            "obs_dim": self.obs_dim,
+            "n_actions": self.n_actions,
+            "hidden": list(self.hidden),
+            "state_dict": dict(self.net.state_dict()),
+        }
+        with atomic_open(path) as f:
+            torch.save(payload, f)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> RewardNetwork:
+        """Read a ``reward.pt`` (``weights_only=True``: a file can never run code)."""
+        payload = torch.load(Path(path), weights_only=True, map_location="cpu")
+        if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+            raise ValueError(f"{path} is not an lfd_torch reward network ({FORMAT})")
+        model = cls.build(payload["obs_dim"], payload["n_actions"], payload["hidden"])
+        model.net.load_state_dict(payload["state_dict"])
+        return model
+
+
+class LearnedReward(gymnasium.Wrapper):
+    """Replaces the env's reward by ``model(obs, onehot(action))`` of the observation the action
+    was taken in; ``info["true_reward"]`` keeps the env's own. Observations, actions,
+    termination and truncation are the env's."""
+
+    def __init__(self, env: gymnasium.Env, model: RewardNetwork) -> None:
+        super().__init__(env)
+        if not isinstance(env.action_space, gymnasium.spaces.Discrete):
+            raise ValueError(f"LearnedReward needs a Discrete action space, got {env.action_space}")
+        if int(env.action_space.n) != model.n_actions:
+            raise ValueError(
+                f"the reward network has {model.n_actions} actions, the env {env.action_space.n}"
+            )
+        self.model = model
+        self._obs: Any = None
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._obs = obs
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        a = int(action) - int(self.env.action_space.start)
+        with torch.no_grad():
+            x = torch.as_tensor(np.asarray(self._obs, dtype=np.float64)).reshape(1, -1)
+            reward = float(self.model.table(x)[0, a])
+        obs, true_reward, terminated, truncated, info = self.env.step(action)
+        self._obs = obs
+        return obs, reward, terminated, truncated, {**info, "true_reward": true_reward}
+
+
+def reoptimise(
+    make_env: Any,
+    model: RewardNetwork,
+    *,
+    task: str,
+    steps: int | None = None,
+    seed: int = 0,
+) -> Any:
+    """Train stable-baselines3's DQN on ``LearnedReward(make_env(), model)`` with rl-zoo3's
+    hyperparameters for ``task`` (``steps`` overrides their ``n_timesteps``); returns the agent.
+    Raises ImportError with :data:`RL_EXTRA_MESSAGE` without stable-baselines3."""
+    try:
+        from stable_baselines3 import DQN
+    except ImportError as err:
+        raise ImportError(RL_EXTRA_MESSAGE) from err
+    hp = dict(DQN_HYPERPARAMS.get(task, DQN_HYPERPARAMS["CartPole-v1"]))
+    total = int(hp.pop("n_timesteps")) if steps is None else int(steps)
+    hp.pop("n_timesteps", None)
+    net_arch = hp.pop("net_arch")
+    env = LearnedReward(make_env(), model)
+    env.reset(seed=seed)
+    agent = DQN(
+        "MlpPolicy",
+        env,
+        seed=seed,
+        verbose=0,
+        device="cpu",
+        policy_kwargs={"net_arch": net_arch},
+        **hp,
+    )
+    agent.learn(total_timesteps=total)
+    return agent

@@ -1,0 +1,168 @@
+"""Neural CSI on vector observations: the reward network, its file, the wrapper, re-optimisation.
+
+Step 2 regresses ``Q(s,a) - gamma (1 - terminated) max_b Q(s',b)`` (plus the authors' samples
+for the expert states' other actions) with an MLP over the observation; the network is saved as
+``reward.pt`` and replaces the env's reward in :class:`~lfd_torch.rewards.LearnedReward`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from lfd_torch import train
+from lfd_torch.data import Transitions, sample_env
+from lfd_torch.rewards import LearnedReward, RewardNetwork
+from lfd_torch.trainers import Batch
+from lfd_torch.trainers.csi import csi_targets
+
+
+def controller(obs: np.ndarray, rng: np.random.Generator | None = None) -> int:
+    return int(3 * obs[2] + obs[3] + 0.1 * obs[0] + 0.3 * obs[1] > 0)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("demos") / "cartpole.npz"
+    sample_env(gymnasium.make("CartPole-v1"), controller, n_trajectories=2, horizon=40, rng=0).save(
+        path
+    )
+    return path
+
+
+FAST = ["--env", "CartPole-v1", "--score", "mlp", "--steps", "20", "--no-progress"]
+
+
+class Fixed(nn.Module):
+    """Q(x) = [x_0, 2 x_0] on 2-D observations."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.stack([x[:, 0], 2 * x[:, 0]], -1).double()
+
+
+def test_csi_targets_on_observations_by_hand() -> None:
+    obs = np.array([[1.0, 0.0], [2.0, 0.0], [3.0, 0.0]])
+    d = Transitions.from_numpy(
+        states=obs[:2],
+        actions=np.array([1, 0]),
+        next_states=obs[1:],
+        trajectory_ids=np.zeros(2, dtype=np.int64),
+        steps=np.arange(2),
+        terminated=np.array([False, True]),
+    )
+    states, actions, targets = csi_targets(Fixed(), Batch(d, d, 2, 0.5, None), heuristic=True)
+    # r_0 = Q(s0, 1) - 0.5 max Q(s1) = 2 - 0.5 * 4 = 0; r_1 = Q(s1, 0) - 0 (terminal) = 2
+    # heuristic: r_min - 1 = -1 at (s0, 0) and (s1, 1)
+    assert targets.tolist() == [0.0, 2.0, -1.0, -1.0]
+    assert actions.tolist() == [1, 0, 0, 1]
+    assert states.tolist() == [[1.0, 0.0], [2.0, 0.0], [1.0, 0.0], [2.0, 0.0]]
+
+
+def test_csi_on_cartpole_writes_a_loadable_reward_network(demos: Path, tmp_path: Path) -> None:
+    out = tmp_path / "r"
+    rc = train.main(
+        [
+            "--demos",
+            str(demos),
+            *FAST,
+            "--algo",
+            "csi",
+            "--no-reoptimise",
+            "--out",
+            str(out),
+            "--eval-episodes",
+            "2",
+        ]
+    )
+    assert rc == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["csi_head"] == "mlp"
+    payload = torch.load(out / "reward.pt", weights_only=True)
+    assert payload["obs_dim"] == 4 and payload["n_actions"] == 2 and payload["hidden"] == [64, 64]
+    model = RewardNetwork.load(out / "reward.pt")
+    metrics = json.loads((out / "metrics.json").read_text())
+    # the head fits its own targets: rebuild them from score.pt and compare the fit's error
+    from lfd_torch.features import ObservationFeatures
+    from lfd_torch.scores import MLPScore
+
+    score = MLPScore(ObservationFeatures(4), 2)
+    score.load_state_dict(torch.load(out / "score.pt", weights_only=True))
+    problem = train.make_problem(
+        train.parse_config(["--demos", str(demos), *FAST, "--algo", "csi"])
+    )
+    batch = Batch(problem.expert, problem.transitions, 2, 0.9, None)
+    states, actions, targets = csi_targets(score, batch, heuristic=True)
+    with torch.no_grad():
+        onehot = torch.nn.functional.one_hot(actions, 2)
+        rmse = float((model(states, onehot) - targets).pow(2).mean().sqrt())
+    assert rmse == pytest.approx(metrics["head_rmse"], rel=1e-5, abs=1e-6)
+
+
+def test_learned_reward_replaces_the_reward_and_keeps_the_dynamics() -> None:
+    torch.manual_seed(0)
+    model = RewardNetwork.build(4, 2, hidden=(8,))
+    wrapped = LearnedReward(gymnasium.make("CartPole-v1"), model)
+    plain = gymnasium.make("CartPole-v1")
+    obs_w, _ = wrapped.reset(seed=3)
+    obs_p, _ = plain.reset(seed=3)
+    for t in range(10):
+        a = t % 2
+        with torch.no_grad():
+            expected = float(model(torch.as_tensor(obs_w)[None].double(), torch.eye(2)[a][None])[0])
+        obs_w, r, term_w, trunc_w, info = wrapped.step(a)
+        obs_p, r_true, term_p, trunc_p, _ = plain.step(a)
+        np.testing.assert_array_equal(obs_w, obs_p)
+        assert (term_w, trunc_w) == (term_p, trunc_p)
+        assert r == pytest.approx(expected, abs=1e-12) and info["true_reward"] == r_true
+    with pytest.raises(ValueError, match="2 actions, the env 3"):
+        LearnedReward(gymnasium.make("Acrobot-v1"), model)
+
+
+def test_reoptimise_reports_the_agents_true_return(demos: Path, tmp_path: Path) -> None:
+    pytest.importorskip("stable_baselines3")
+    out = tmp_path / "r"
+    rc = train.main(
+        [
+            "--demos",
+            str(demos),
+            *FAST,
+            "--algo",
+            "csi",
+            "--rl-steps",
+            "300",
+            "--out",
+            str(out),
+            "--eval-episodes",
+            "2",
+        ]
+    )
+    assert rc == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    # a CartPole episode lasts at least 8 steps and at most 500, one reward point each
+    assert 8 <= metrics["reward_return_mean"] <= 500 and metrics["reward_return_std"] >= 0
+    assert metrics["rl_seconds"] > 0
+
+
+def test_csi_heads_other_than_mlp_are_refused_on_observations(demos: Path, tmp_path, capsys):
+    rc = train.main(
+        [
+            "--demos",
+            str(demos),
+            *FAST,
+            "--algo",
+            "csi",
+            "--csi-head",
+            "ridge",
+            "--no-reoptimise",
+            "--out",
+            str(tmp_path / "r"),
+        ]
+    )
+    err = capsys.readouterr().err
+    assert rc == 2 and "CSI's reward is the MLP head" in err and not (tmp_path / "r").exists()
