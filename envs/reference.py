@@ -11,7 +11,12 @@ from __future__ import annotations
 
 __all__ = ["EXPERT_RETURNS", "expert_return"]
 
-EXPERT_RETURNS: dict[str, float] = {}
+EXPERT_RETURNS: dict[str, float] = {
+    "CartPole-v1": 500.0,
+    "Acrobot-v1": -73.02,
+    "MountainCar-v0": -105.26,
+    "LunarLander-v3": 252.75,
+}
 """Task id -> the expert's mean undiscounted return."""
 
 

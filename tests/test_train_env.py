@@ -305,3 +305,16 @@ def test_tabular_only_learners_are_refused_on_vector_observations(
     rc, stdout, err = _run(["--demos", str(demos), *FAST, *flags, "--out", str(out)], capsys)
     assert rc == 2 and "needs integer states" in err, err
     assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_reference_returns_are_the_recorded_experts() -> None:
+    from lfd_torch.envs.reference import EXPERT_RETURNS
+
+    recorded = json.loads((Path(__file__).parents[1] / "docs/experts/experts.json").read_text())
+    tasks = recorded["tasks"]
+    assert set(EXPERT_RETURNS) == set(tasks)
+    for task, entry in tasks.items():
+        assert EXPERT_RETURNS[task] == pytest.approx(entry["expert_return_mean"], abs=5e-3)
+        # the shipped demonstrations are the recorded ones
+        data = Transitions.load(Path(__file__).parents[1] / f"docs/experts/{task}.npz")
+        assert data.n_trajectories == entry["episodes"] and len(data) == entry["transitions"]
