@@ -136,6 +136,9 @@ class TrainConfig:
         None,
         "expert demonstrations D_E: a Transitions .npz file, or a local Minari dataset id/path",
     )
+    demo_episodes: int | None = _f(
+        None, "keep the first N trajectories of --demos (by trajectory id; default: all)"
+    )
     nonexpert_demos: str | None = _f(
         None,
         "non-expert transitions D_NE (.npz or Minari) instead of sampling --nonexpert-trajectories "
@@ -339,7 +342,7 @@ def _garnet_problem(cfg: TrainConfig) -> Problem:
     garnet = make_garnet(cfg.n_dims, gamma=cfg.gamma, seed=cfg.garnet_seed)
     rng = np.random.default_rng(cfg.seed)
     if cfg.demos is not None:
-        expert = _load_demos(cfg.demos, garnet.n_states, garnet.n_actions)
+        expert = first_episodes(_load_demos(cfg.demos, garnet.n_states, garnet.n_actions), cfg)
     else:
         expert = sample_mdp(
             garnet.mdp,
@@ -410,6 +413,18 @@ def load_demos(
     return data
 
 
+def first_episodes(data: Transitions, cfg: TrainConfig) -> Transitions:
+    """The first ``--demo-episodes`` trajectories of ``data`` (by trajectory id), or all."""
+    if cfg.demo_episodes is None:
+        return data
+    ids = torch.unique(data.trajectory_ids)
+    if cfg.demo_episodes > len(ids):
+        raise UsageError(
+            f"--demo-episodes {cfg.demo_episodes}: --demos holds only {len(ids)} trajectories"
+        )
+    return data.select(torch.isin(data.trajectory_ids, ids[: cfg.demo_episodes]))
+
+
 def _load_demos(path: str, n_states: int | None, n_actions: int) -> Transitions:
     return load_demos(path, n_states, n_actions)
 
@@ -453,7 +468,7 @@ def _env_problem(cfg: TrainConfig) -> Problem:
             f"--features {cfg.features} needs a tabular env; {cfg.env} observes vectors, which "
             "score functions take as they are (leave out --features)"
         )
-    expert = load_demos(cfg.demos, n_states, n_actions, obs_dim)
+    expert = first_episodes(load_demos(cfg.demos, n_states, n_actions, obs_dim), cfg)
     nonexpert = _env_nonexpert(cfg, env, n_states, n_actions, obs_dim)
     if nonexpert is not None and nonexpert.states.dtype != expert.states.dtype:
         nonexpert = dataclasses.replace(
@@ -923,6 +938,8 @@ def check_config(cfg: TrainConfig) -> None:
         np.isfinite(cfg.transfer_gamma) and 0 <= cfg.transfer_gamma < 1
     ):
         raise UsageError(f"--transfer-gamma {cfg.transfer_gamma}: must be in [0, 1)")
+    if cfg.demo_episodes is not None and cfg.demo_episodes < 1:
+        raise UsageError(f"--demo-episodes {cfg.demo_episodes}: must be >= 1")
     if cfg.rl_steps is not None and cfg.rl_steps < 1:
         raise UsageError(f"--rl-steps {cfg.rl_steps}: must be >= 1")
     if cfg.reoptimise or (cfg.reoptimise is None and cfg.algo == "csi" and cfg.env != GARNET_ENV):

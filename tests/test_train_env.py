@@ -318,3 +318,14 @@ def test_reference_returns_are_the_recorded_experts() -> None:
         # the shipped demonstrations are the recorded ones
         data = Transitions.load(Path(__file__).parents[1] / f"docs/experts/{task}.npz")
         assert data.n_trajectories == entry["episodes"] and len(data) == entry["transitions"]
+
+
+def test_demo_episodes_keeps_the_first_trajectories(demos: Path, capsys) -> None:
+    given = Transitions.load(demos)
+    cfg = train.parse_config(["--demos", str(demos), *FAST, "--demo-episodes", "1"])
+    expert = train.make_problem(cfg).expert
+    first = given.select(given.trajectory_ids == 0)
+    for name in ALL_FIELDS:
+        assert torch.equal(getattr(expert, name), getattr(first, name)), name
+    rc, _, err = _run(["--demos", str(demos), *FAST, "--demo-episodes", "3"], capsys)
+    assert rc == 2 and "holds only 2 trajectories" in err
