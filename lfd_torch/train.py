@@ -906,8 +906,64 @@ def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
     )
 
 
+MAX_STATES = 10**5
+"""The largest Garnet a run builds (d = 5); larger grids are refused before any work."""
+
+MAX_NETWORK_PARAMETERS = 50_000_000
+"""The largest MLP (in parameters) a run builds, about 200 MB of float32 weights."""
+
+MAX_TRANSITIONS = 10**7
+"""The most transitions a sampled data set (L x H) may hold."""
+
+
 def check_config(cfg: TrainConfig) -> None:
     """Refuse flags that cannot make a run, before any work (one line each)."""
+    for name in ("gamma", "lam", "lr", "weight_decay", "transfer_gamma", "expert_return"):
+        value = getattr(cfg, name)
+        if value is not None and not np.isfinite(value):
+            raise UsageError(f"--{name.replace('_', '-')} {value}: must be a finite number")
+    if not 0 <= cfg.gamma < 1:
+        raise UsageError(f"--gamma {cfg.gamma}: must be in [0, 1)")
+    if cfg.lam < 0:
+        raise UsageError(f"--lam {cfg.lam}: must be >= 0")
+    if cfg.lr is not None and cfg.lr <= 0:
+        raise UsageError(f"--lr {cfg.lr}: must be > 0")
+    if cfg.patience is not None and cfg.patience < 1:
+        raise UsageError(f"--patience {cfg.patience}: must be >= 1 (leave it out: no early stop)")
+    if cfg.env == GARNET_ENV and not (1 <= cfg.n_dims <= 5 and 10**cfg.n_dims <= MAX_STATES):
+        raise UsageError(
+            f"--n-dims {cfg.n_dims}: must be 1 to 5 (N_S = 10^d states; d = 5 is 100,000 "
+            "states, the largest Garnet a run builds)"
+        )
+    for flag, count, horizon in (
+        ("expert", cfg.expert_trajectories, cfg.expert_horizon),
+        ("nonexpert", cfg.nonexpert_trajectories, cfg.nonexpert_horizon),
+    ):
+        if count * horizon > MAX_TRANSITIONS:
+            raise UsageError(
+                f"--{flag}-trajectories x --{flag}-horizon = {count * horizon:,} transitions: "
+                f"more than {MAX_TRANSITIONS:,}"
+            )
+    if cfg.expert_trajectories < 1 or cfg.expert_horizon < 1:
+        raise UsageError("--expert-trajectories and --expert-horizon must be >= 1")
+    if cfg.score == "mlp":
+        widths = [*_hidden(cfg)]
+        sizes = [100, *widths, 10]
+        params = sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:], strict=False))
+        if params > MAX_NETWORK_PARAMETERS:
+            raise UsageError(
+                f"--hidden {cfg.hidden}: about {params:,} parameters, more than "
+                f"{MAX_NETWORK_PARAMETERS:,}; choose narrower layers"
+            )
+    if cfg.device != "cpu":
+        try:
+            device = torch.device(cfg.device)
+        except RuntimeError as err:
+            raise UsageError(f"--device {cfg.device}: not a torch device ({err})") from None
+        if device.type == "cuda" and not torch.cuda.is_available():
+            raise UsageError(f"--device {cfg.device}: CUDA is not available on this machine")
+        if device.type not in ("cpu", "cuda"):
+            raise UsageError(f"--device {cfg.device}: use cpu or cuda[:N]")
     if cfg.batch_size is not None and cfg.batch_size < 1:
         raise UsageError(
             f"--batch-size {cfg.batch_size}: must be >= 1 (leave it out for full-batch training)"
@@ -962,8 +1018,6 @@ def check_config(cfg: TrainConfig) -> None:
 
 def run(cfg: TrainConfig) -> dict[str, Any]:
     """Train, evaluate and write the run directory; returns the metrics."""
-    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
-        raise UsageError(f"--device {cfg.device}: CUDA is not available on this machine")
     check_config(cfg)
     out = Path(cfg.out or default_out(cfg))
     if out.exists() and not (cfg.force and out.is_dir()):
@@ -1043,6 +1097,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         metrics = run(cfg)
     except (UsageError, DataError, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a read-only or full --out, a vanished file: one line, nothing kept
+        print(
+            f"error: {err.strerror or err} ({err.filename or cfg.out}); check --out",
+            file=sys.stderr,
+        )
         return 2
     print(summary_line(cfg, metrics))
     return 0

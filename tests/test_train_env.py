@@ -329,3 +329,51 @@ def test_demo_episodes_keeps_the_first_trajectories(demos: Path, capsys) -> None
         assert torch.equal(getattr(expert, name), getattr(first, name)), name
     rc, _, err = _run(["--demos", str(demos), *FAST, "--demo-episodes", "3"], capsys)
     assert rc == 2 and "holds only 2 trajectories" in err
+
+
+@pytest.mark.parametrize(
+    ("flags", "pattern"),
+    [
+        (["--lam", "nan"], r"--lam nan: must be a finite number"),
+        (["--lam", "inf"], r"--lam inf: must be a finite number"),
+        (["--lr", "nan"], r"--lr nan: must be a finite number"),
+        (["--gamma", "1.5"], r"--gamma 1.5: must be in \[0, 1\)"),
+        (["--device", "bogus"], r"--device bogus: not a torch device"),
+        (["--n-dims", "8"], r"--n-dims 8: must be 1 to 5"),
+        (["--expert-trajectories", "1e9"], r"invalid int value: '1e9'"),
+        (["--expert-trajectories", "1000000000"], r"more than 10,000,000"),
+        (["--hidden", "100000,100000", "--score", "mlp"], r"more than 50,000,000"),
+        (["--patience", "-1"], r"--patience -1: must be >= 1"),
+        (["--eval-episodes", "0"], r"--eval-episodes 0: must be >= 1"),
+    ],
+)
+def test_bad_numbers_exit_2_before_any_work(flags, pattern, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "r"
+    try:
+        code = train.main([*flags, "--out", str(out), "--no-progress"])
+    except SystemExit as exit_:
+        code = exit_.code
+    err = capsys.readouterr().err
+    assert code == 2 and re.search(pattern, err), err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err and not out.exists()
+
+
+@pytest.mark.skipif(__import__("os").geteuid() == 0, reason="root writes anywhere")
+def test_a_read_only_out_is_one_line(tmp_path: Path, capsys) -> None:
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    rc = train.main(["--out", str(locked / "r"), "--steps", "2", "--no-progress"])
+    assert rc == 2 and "Permission denied" in capsys.readouterr().err
+
+
+def test_a_full_disk_is_one_line_and_leaves_nothing(tmp_path: Path, capsys, monkeypatch) -> None:
+    import errno
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "r"))
+
+    monkeypatch.setattr(train, "_write_json", full)  # the run's first file, config.json
+    rc = train.main(["--out", str(tmp_path / "r"), "--steps", "2", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "No space left on device" in err and len(err.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
