@@ -1028,8 +1028,8 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
     umask = os.umask(0)
     os.umask(umask)
     tmp.chmod(0o777 & ~umask)  # mkdtemp makes it 0700; a run directory follows the umask
+    logger = RunLogger(cfg.logdir or tmp)
     try:
-        logger = RunLogger(cfg.logdir or tmp)
         result, metrics = fit_problem(cfg, problem, logger)
         returns = metrics.pop("eval_returns", None)
         resolved = dataclasses.asdict(resolve(cfg, problem, out))
@@ -1063,6 +1063,7 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
         else:
             os.replace(tmp, out)
     except BaseException:
+        logger.close()  # its writer thread must not write into the directory being removed
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     metrics["out"] = str(out)

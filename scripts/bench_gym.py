@@ -618,6 +618,18 @@ def figure(rows: Sequence[dict[str, Any]]) -> bytes:
     return buf.getvalue()
 
 
+def rescore(out: Path, experts_dir: Path) -> None:
+    """Recompute every record's normalised score from the returns of ``experts.json`` (e.g. once
+    the experts' reference returns are measured anew); the returns themselves are untouched."""
+    rows = read_records(out / RECORDS)
+    refs = load_references(experts_dir, sorted({r["task"] for r in rows}))
+    for r in rows:
+        r.update(refs[r["task"]])
+        r["normalized_score"] = normalized(float(r["return_mean"]), refs[r["task"]])
+    write_records(out / RECORDS, rows)
+    say(f"{len(rows)} records rescored with {experts_dir / 'experts.json'}")
+
+
 def report(out: Path) -> None:
     rows = read_records(out / RECORDS)
     if not rows:
@@ -674,6 +686,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--report-only", action="store_true", help="rebuild gym.md and gym.png from the records"
     )
+    parser.add_argument(
+        "--rescore",
+        action="store_true",
+        help="recompute the records' normalised scores from --experts-dir's experts.json first",
+    )
     return parser
 
 
@@ -689,6 +706,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise BenchError("--bc-batches must be >= 1")
         if not args.report_only:
             run_all(args, command)
+        if args.rescore:
+            rescore(Path(args.out), Path(args.experts_dir))
         report(Path(args.out))
     except (BenchError, train.UsageError) as err:
         print(f"error: {err}", file=sys.stderr)
