@@ -151,7 +151,10 @@ def make_garnet(
     points += coords[:, None, None, :]
     np.rint(points, out=points)
     np.clip(points, 0, side - 1, out=points)
-    next_states = np.ravel_multi_index(np.moveaxis(points.astype(np.int64), -1, 0), (side,) * d)
+    # numpy's stubs give ravel_multi_index of an array of indices their scalar overload's intp
+    next_states: np.ndarray = np.ravel_multi_index(  # type: ignore[assignment]
+        np.moveaxis(points.astype(np.int64), -1, 0), (side,) * d
+    )
     del points
 
     # (2) probabilities: gaps between sorted uniform cut points of [0, 1].
@@ -315,7 +318,8 @@ class Garnet:
             "coords": np.asarray(self.coords, dtype=np.int64),
         }
         with atomic_open(target) as f:
-            np.savez(f, **arrays)
+            # ** of a dict also matches allow_pickle: bool for mypy, not at run time
+            np.savez(f, **arrays)  # type: ignore[arg-type]
         return target
 
     @classmethod

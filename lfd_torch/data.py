@@ -96,8 +96,9 @@ class Transitions:
     next_states: Tensor
     trajectory_ids: Tensor
     steps: Tensor
-    terminated: Tensor | None = None  # type: ignore[assignment]  (filled in __post_init__)
-    truncated: Tensor | None = None  # type: ignore[assignment]
+    # None by default, replaced by all-False flags in __post_init__: a Tensor once built
+    terminated: Tensor = None  # type: ignore[assignment]
+    truncated: Tensor = None  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         # frozen: the defaults are set once, here (never-terminating data, e.g. a Garnet's)
@@ -256,7 +257,8 @@ class Transitions:
         """
         self.validate()
         with atomic_open(path) as f:
-            np.savez_compressed(f, **self.as_numpy())
+            # ** of a dict also matches allow_pickle: bool for mypy, not at run time
+            np.savez_compressed(f, **self.as_numpy())  # type: ignore[arg-type]
 
     @classmethod
     def load(

@@ -48,6 +48,9 @@ class StateFeatures(nn.Module):
 class TabularFeatures(StateFeatures):
     """``psi(s) = one-hot(s)``, dimension N_S; built per batch, never as an S x S table."""
 
+    n_states: int
+    _anchor: Tensor
+
     def __init__(self, n_states: int, *, dtype: torch.dtype = torch.float64) -> None:
         super().__init__()
         if n_states < 1:
@@ -87,6 +90,11 @@ class RBFFeatures(StateFeatures):
         centres: ``[k, d]``; default: :func:`checkerboard_centres` (N_S / 2 of them).
         sigma: ``sigma_phi`` (SPEC: 1).
     """
+
+    n_states: int
+    coords: Tensor
+    centres: Tensor
+    _table: Tensor | None
 
     def __init__(
         self,
@@ -137,6 +145,9 @@ class RBFFeatures(StateFeatures):
 class CoordinateFeatures(StateFeatures):
     """``psi(s) = coords[s]`` (raw grid coordinates, e.g. for an MLP Q-network or a tree)."""
 
+    n_states: int
+    coords: Tensor
+
     def __init__(self, coords: np.ndarray | Tensor, *, dtype: torch.dtype = torch.float64) -> None:
         super().__init__()
         self.register_buffer("coords", _tensor(coords, dtype))
@@ -154,6 +165,9 @@ class ObservationFeatures(StateFeatures):
     ``shift`` and ``scale`` are buffers: they are saved in the score function's state dict, so
     a reloaded Q-network sees its inputs as it was trained on them.
     """
+
+    shift: Tensor
+    scale: Tensor
 
     def __init__(
         self,

@@ -325,10 +325,10 @@ def _chain_matvec(index: Tensor, weight: Tensor) -> Callable[[Tensor], Tensor]:
     if index.numel() <= _SMALL_CHAIN:
         # one small chain (an unbatched d=3 Garnet): a product and a sum over K cost a third
         # less than einsum; on a batch einsum's reduction is several times faster (measured)
-        def matvec(v: Tensor) -> Tensor:
+        def small_matvec(v: Tensor) -> Tensor:
             return (v.gather(1, flat).reshape(index.shape) * weight).sum(-1)
 
-        return matvec
+        return small_matvec
 
     def matvec(v: Tensor) -> Tensor:
         return torch.einsum("nsk,nsk->ns", v.gather(1, flat).reshape(index.shape), weight)

@@ -78,21 +78,9 @@ DQN_HYPERPARAMS: dict[str, dict[str, Any]] = {
         exploration_final_eps=0.07,
         net_arch=[256, 256],
     ),
-    "LunarLander-v3": dict(
-        n_timesteps=100_000,
-        learning_rate=6.3e-4,
-        batch_size=128,
-        buffer_size=50_000,
-        learning_starts=0,
-        gamma=0.99,
-        target_update_interval=250,
-        train_freq=4,
-        gradient_steps=-1,
-        exploration_fraction=0.12,
-        exploration_final_eps=0.1,
-        net_arch=[256, 256],
-    ),
+    # rl-zoo3 lists the same DQN settings for LunarLander-v3 as for Acrobot-v1
 }
+DQN_HYPERPARAMS["LunarLander-v3"] = dict(DQN_HYPERPARAMS["Acrobot-v1"])
 """Used for a task of this table; any other task gets CartPole's."""
 
 
@@ -169,7 +157,9 @@ class LearnedReward(gymnasium.Wrapper):
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-        a = int(action) - int(self.env.action_space.start)
+        space = self.env.action_space
+        assert isinstance(space, gymnasium.spaces.Discrete)  # checked in __init__
+        a = int(action) - int(space.start)
         with torch.no_grad():
             x = torch.as_tensor(np.asarray(self._obs, dtype=np.float64)).reshape(1, -1)
             reward = float(self.model.table(x)[0, a])
@@ -184,10 +174,13 @@ def reoptimise(
     *,
     task: str,
     steps: int | None = None,
+    gamma: float | None = None,
     seed: int = 0,
 ) -> Any:
     """Train stable-baselines3's DQN on ``LearnedReward(make_env(), model)`` with rl-zoo3's
-    hyperparameters for ``task`` (``steps`` overrides their ``n_timesteps``); returns the agent.
+    hyperparameters for ``task`` (``steps`` overrides their ``n_timesteps``, ``gamma`` their
+    discount: a reward learned as ``J*Q`` for one discount makes the expert optimal for that
+    discount, not for another); returns the agent.
     Raises ImportError with :data:`RL_EXTRA_MESSAGE` without stable-baselines3."""
     try:
         from stable_baselines3 import DQN
@@ -197,6 +190,8 @@ def reoptimise(
     total = int(hp.pop("n_timesteps")) if steps is None else int(steps)
     hp.pop("n_timesteps", None)
     net_arch = hp.pop("net_arch")
+    if gamma is not None:
+        hp["gamma"] = gamma
     env = LearnedReward(make_env(), model)
     env.reset(seed=seed)
     agent = DQN(

@@ -202,7 +202,7 @@ class BoostedScore(ScoreFunction):
             )
         if isinstance(n_used, bool) or not isinstance(n_used, int) or not 0 <= n_used <= len(trees):
             raise ValueError(f"BoostedScore: n_used must be an int in [0, {len(trees)}]")
-        restored = []
+        restored: list[object] = []
         width = getattr(self.features, "dim", None)
         for k, tree in enumerate(trees):
             try:

@@ -26,7 +26,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, Literal, NoReturn, cast
 
 import numpy as np
 import torch
@@ -597,8 +597,9 @@ def make_trainer(
     if cfg.algo == "scirl":
         return T.SCIRLTrainer(
             features=make_features(cfg, problem),
-            mu=cfg.mu,
-            reward_features=cfg.reward_features,
+            # str flags of these choices (argparse and the trainer check them)
+            mu=cast(Literal["lstd", "mc"], cfg.mu),
+            reward_features=cast(Literal["state", "state-action"], cfg.reward_features),
             **optim,
             **common,
         )
@@ -661,7 +662,7 @@ def make_trainer(
         head_kwargs["hidden"] = _hidden(cfg)
     return T.CSITrainer(
         score_trainer=score_learner(cfg.csi_score),
-        head=head,
+        head=cast("T.csi.HeadName", head),  # a str of HeadName: CSITrainer checks it
         features=head_input,
         head_kwargs=head_kwargs,
         heuristic=cfg.csi_heuristic,
@@ -816,6 +817,7 @@ def fit_problem(
             result.reward_model,
             task=cfg.env,
             steps=cfg.rl_steps,
+            gamma=cfg.gamma,  # the discount the reward was learned for
             seed=cfg.seed,
         )
         metrics["rl_seconds"] = time.perf_counter() - start

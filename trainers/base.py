@@ -336,7 +336,7 @@ class Trainer:
         history: list[dict[str, float]] = []
         if score is not None:
             score = score.to(self.device)
-            params = [p for p in score.parameters() if p.requires_grad]
+            params: list[Tensor] = [p for p in score.parameters() if p.requires_grad]
             if params and self.gradient_steps() > 0:
                 self._optimise(score, params, batch, mdp, evaluate, history, self.log_offset)
         result = self.finish(score, batch, mdp)
@@ -390,7 +390,11 @@ class Trainer:
         minibatches = self.batch_size is not None
         for t in bar:
             opt.zero_grad(set_to_none=True)
-            step_batch = batch.sample(self.batch_size, self.generator) if minibatches else batch
+            step_batch = (
+                batch.sample(self.batch_size, self.generator)
+                if self.batch_size is not None
+                else batch
+            )
             total, data, constraint = self.objective(score, step_batch, mdp)
             if not torch.isfinite(total):
                 raise FloatingPointError(

@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 import torch
@@ -70,11 +71,14 @@ class RCALTrainer(ClassifTrainer):
     def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module:
         self.log_offset = self.classif_steps  # RCAL's own steps follow Classif's in TensorBoard
         if self.warm_start is not None:
-            return copy.deepcopy(self.warm_start.score)
+            warm_score = self.warm_start.score
+            assert warm_score is not None  # checked in __init__
+            return copy.deepcopy(warm_score)
         warm = ClassifTrainer(
-            score=super().build_score(batch, mdp),
+            # a copy of the ScoreFunction given at init (Trainer.build_score returns nn.Module)
+            score=cast("ScoreFunction | None", super().build_score(batch, mdp)),
             steps=self.classif_steps,
-            optimizer=self.optimizer,  # type: ignore[arg-type]
+            optimizer=self.optimizer,
             lr=self.lr,
             weight_decay=self.weight_decay,
             batch_size=self.batch_size,

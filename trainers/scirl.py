@@ -15,7 +15,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from lfd_torch.batch_rl import lstd_mu, monte_carlo_mu
+from lfd_torch.batch_rl import LinearFeatureExpectations, lstd_mu, monte_carlo_mu
 from lfd_torch.features import StateActionFeatures, StateFeatures
 from lfd_torch.losses import large_margin
 from lfd_torch.mdp import TabularMDP
@@ -105,6 +105,7 @@ class SCIRLTrainer(Trainer):
         d_e = batch.expert
         phi = StateActionFeatures(self.features, batch.n_actions)
         xi = self._xi(phi)
+        mu_fn: LinearFeatureExpectations | _MonteCarloTable
         if self.mu_kind == "lstd":
             mu_fn = lstd_mu(d_e, phi, xi, batch.gamma, ridge=self.lstd_ridge)
             mu_expert = mu_fn(d_e.states, d_e.actions)  # [N, k]
@@ -121,11 +122,12 @@ class SCIRLTrainer(Trainer):
         return SCIRLScore(mu_fn, mu_expert.shape[1], n_a)
 
     def data_loss(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
+        assert isinstance(score, SCIRLScore)  # the one build_score made
         q = self.classifier_features @ score.theta  # Q_theta(s_i, a) = theta^T mu(s_i, a)
         return large_margin(q, batch.expert.actions, self.margin)
 
     def finish(self, score: nn.Module | None, batch: Batch, mdp: TabularMDP | None) -> FitResult:
-        assert score is not None and batch.n_states is not None
+        assert isinstance(score, SCIRLScore) and batch.n_states is not None
         theta = score.theta.detach()
         all_states = torch.arange(batch.n_states, device=theta.device)
         phi = StateActionFeatures(self.features, batch.n_actions)

@@ -87,7 +87,7 @@ def _integer(name: str, value: Any, low: int, high: int) -> int:
         raise ValueError(f"{name} must be an integer, got {value!r}")
     if value < low:
         raise ValueError(f"{name} must be >= {low}, got {value}")
-    if value > high:
+    if value > high:  # type: ignore[operator]  # typeshed's numbers.Real has no __gt__
         raise ValueError(f"{name} must be <= {high} (the budget runner.LIMITS), got {value}")
     return int(value)
 
