@@ -8,15 +8,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.setpolicy import greedy_policy
 
 __all__ = [
     "margin_matrix",
     "large_margin",
     "sampled_bellman_residual",
-    "sampled_bellman_l1",
-    "exact_bellman_l1",
     "expected_accuracy",
 ]
 
@@ -49,21 +46,6 @@ def sampled_bellman_residual(
         # where, not a product: non-terminal rows stay bit-identical to the unmasked formula
         next_value = torch.where(terminated, torch.zeros_like(next_value), next_value)
     return q_sa - gamma * next_value
-
-
-def sampled_bellman_l1(
-    q_sa: Tensor,
-    next_scores: Tensor,
-    gamma: float | Tensor,
-    terminated: Tensor | None = None,
-) -> Tensor:
-    """RCAL's proxy without the model: ``(1/N_R) sum_j |r_j|`` with the sampled ``r_j`` above."""
-    return sampled_bellman_residual(q_sa, next_scores, gamma, terminated).abs().mean()
-
-
-def exact_bellman_l1(mdp: TabularMDP, q_table: Tensor) -> Tensor:
-    """RCAL's penalty with the model: ``mean_{s,a} |J*Q(s, a)|`` (nu uniform), per MDP."""
-    return j_star(mdp, q_table).abs().mean(dim=(-2, -1))
 
 
 def expected_accuracy(scores: Tensor, actions: Tensor) -> float:

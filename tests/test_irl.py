@@ -10,7 +10,6 @@ from lfd_torch.data import Transitions, sample_mdp, uniform_policy
 from lfd_torch.envs import make_garnet
 from lfd_torch.evaluation import normalized_error, normalized_error_of_reward
 from lfd_torch.features import CoordinateFeatures, RBFFeatures, TabularFeatures
-from lfd_torch.losses import exact_bellman_l1
 from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.scores import LinearScore
 from lfd_torch.setpolicy import in_c, support
@@ -212,4 +211,5 @@ def test_boosted_rcal_lowers_its_criterion() -> None:
         classif_obj = trainer.objective(classif.score, batch, g.mdp)[0].item()
         assert rcal_obj < classif_obj < 1.0
         table = result.score.table(100)
-        assert exact_bellman_l1(g.mdp, table) < exact_bellman_l1(g.mdp, classif.score.table(100))
+        mean_abs = j_star(g.mdp, classif.score.table(100)).abs().mean()
+        assert j_star(g.mdp, table).abs().mean() < mean_abs

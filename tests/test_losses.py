@@ -73,7 +73,6 @@ def test_exact_penalty_equals_mean_abs_j_star_and_a_dense_numpy_one(
     p = mdp.dense_transitions().numpy()
     dense = q - 0.9 * p @ q.max(1)
     assert got == pytest.approx(np.abs(dense).mean(), rel=1e-12)
-    assert L.exact_bellman_l1(mdp, torch.as_tensor(q)).item() == pytest.approx(got, rel=1e-12)
 
 
 def test_penalties_are_differentiable(rng: np.random.Generator) -> None:

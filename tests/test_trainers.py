@@ -11,8 +11,8 @@ from lfd_torch.data import Transitions
 from lfd_torch.envs import make_garnet
 from lfd_torch.evaluation import normalized_error
 from lfd_torch.features import CoordinateFeatures, TabularFeatures
-from lfd_torch.losses import exact_bellman_l1, large_margin
-from lfd_torch.mdp import TabularMDP
+from lfd_torch.losses import large_margin
+from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.scores import LinearScore, MLPScore
 from lfd_torch.trainers import (
     Batch,
@@ -81,7 +81,7 @@ def test_rcal_lowers_its_criterion_below_the_classif_start(known: bool) -> None:
     assert criterion(rcal.score) < criterion(classif.score)
     # the reward it implies is sparser than Classif's, on the true model
     q_c, q_r = classif.score.table(100).detach(), rcal.score.table(100).detach()
-    assert exact_bellman_l1(mdp, q_r) < exact_bellman_l1(mdp, q_c)
+    assert j_star(mdp, q_r).abs().mean() < j_star(mdp, q_c).abs().mean()
 
 
 def test_same_seed_same_numbers_mlp() -> None:
