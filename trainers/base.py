@@ -267,6 +267,33 @@ class Trainer:
         self.generator = torch.Generator()
         self.log_offset = 0
 
+    def options(self) -> dict[str, Any]:
+        """The base class's options as this trainer resolved them (the optimiser and steps
+        its score function chose), for building a related trainer with :meth:`clone`."""
+        return {
+            "score": self.score,
+            "constraints": list(self.constraints),
+            "steps": self.steps,
+            "optimizer": self.optimizer,
+            "lr": self.lr,
+            "weight_decay": self.weight_decay,
+            "batch_size": self.batch_size,
+            "margin": self.margin,
+            "patience": self.patience,
+            "seed": self.seed,
+            "device": self.device,
+            "logger": self.logger,
+            "progress": self.progress,
+            "eval_every": self.eval_every,
+            "log_every": self.log_every,
+        }
+
+    def clone(self, cls: type[Trainer] | None = None, **changes: Any) -> Trainer:
+        """A trainer of class ``cls`` (default: this one's) with this trainer's options, some
+        changed: RCAL's Classif warm start is ``self.clone(ClassifTrainer, steps=...,
+        constraints=())``. A class with options of its own takes them in ``changes``."""
+        return (cls or type(self))(**{**self.options(), **changes})
+
     # ------------------------------------------------------------------ hooks
     def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module | None:
         """Hook 1: the score function to optimise (None: nothing to optimise, e.g. an IRL

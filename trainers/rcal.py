@@ -74,21 +74,12 @@ class RCALTrainer(ClassifTrainer):
             warm_score = self.warm_start.score
             assert warm_score is not None  # checked in __init__
             return copy.deepcopy(warm_score)
-        warm = ClassifTrainer(
+        warm = self.clone(
+            ClassifTrainer,
             # a copy of the ScoreFunction given at init (Trainer.build_score returns nn.Module)
             score=cast("ScoreFunction | None", super().build_score(batch, mdp)),
             steps=self.classif_steps,
-            optimizer=self.optimizer,
-            lr=self.lr,
-            weight_decay=self.weight_decay,
-            batch_size=self.batch_size,
-            margin=self.margin,
-            patience=self.patience,
-            seed=self.seed,
-            device=self.device,
-            logger=self.logger,
-            progress=self.progress,
-            log_every=self.log_every,
+            constraints=(),
         )
         score = warm.fit(batch, mdp=mdp).score
         assert score is not None
