@@ -15,6 +15,7 @@ TAGS: dict[str, str] = {
     "loss/total": "training objective: data term + weighted constraints",
     "loss/margin": "large-margin classification loss on the expert pairs D_CE",
     "loss/constraint": "weighted sum of the reward constraints (RCAL: lambda * mean |J*Q|)",
+    "loss/constraint/{name}": "one constraint's weighted penalty (e.g. l1_sparsity)",
     "train/expert_accuracy": "probability that the greedy policy picks the expert's action on D_E",
     "train/grad_norm": "norm of the (sub)gradient of the objective",
     "train/feature_gap": (

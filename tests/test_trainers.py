@@ -20,6 +20,7 @@ from lfd_torch.trainers import (
     NormalizedSubgradient,
     RCALTrainer,
     RewardConstraint,
+    StateOnlyReward,
     TreeTrainer,
     implied_reward,
 )
@@ -208,3 +209,39 @@ def test_a_user_constraint_plugs_into_rcal() -> None:
     ).fit(batch, mdp=mdp)
     with torch.no_grad():
         assert smooth.penalty(with_c.score, batch, mdp) < smooth.penalty(plain.score, batch, mdp)
+
+
+def test_each_constraint_is_logged_and_a_weight_may_follow_a_schedule() -> None:
+    batch, mdp, _ = small_problem(0)
+
+    def make(weight) -> RCALTrainer:
+        return RCALTrainer(
+            score=LinearScore(TabularFeatures(100), 5),
+            lam=0.1,
+            extra_constraints=[(StateOnlyReward(), weight)],
+            steps=20,
+            log_every=5,
+            progress=False,
+        )
+
+    fixed = make(2.0).fit(batch, mdp=mdp)
+    steps_seen: list[int] = []
+
+    def schedule(step: int) -> float:
+        steps_seen.append(step)
+        return 2.0
+
+    scheduled = make(schedule).fit(batch, mdp=mdp)
+    # a constant schedule is the constant weight, bit for bit
+    assert torch.equal(fixed.policy, scheduled.policy)
+    # RCAL's own steps follow the 20 Classif steps on the axis the schedule sees
+    assert min(steps_seen) == 20 and max(steps_seen) == 40
+    rows = [r for r in fixed.history if "loss/constraint/state_only_reward" in r]
+    assert rows, "the per-constraint tags are logged"
+    for r in rows:
+        parts = r["loss/constraint/l1_sparsity"] + r["loss/constraint/state_only_reward"]
+        assert parts == pytest.approx(r["loss/constraint"], rel=1e-12)
+    with pytest.raises(ValueError, match="weight schedule gave -1.0"):
+        make(lambda step: -1.0).fit(batch, mdp=mdp)
+    with pytest.raises(TypeError, match="a number or a schedule"):
+        make("heavy")

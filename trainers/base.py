@@ -51,6 +51,9 @@ __all__ = [
 
 OptimizerName = Literal["subgradient", "adam"]
 
+ConstraintWeight = float | Callable[[int], float]
+"""A constraint's weight: a number, or a schedule ``weight(step) -> float``."""
+
 
 def seed_everything(seed: int) -> torch.Generator:
     """The one seeding helper: seeds torch's global RNG and returns a dedicated generator."""
@@ -211,7 +214,7 @@ class Trainer:
         self,
         *,
         score: ScoreFunction | None = None,
-        constraints: Sequence[tuple[RewardConstraint, float]] = (),
+        constraints: Sequence[tuple[RewardConstraint, ConstraintWeight]] = (),
         steps: int | None = None,
         optimizer: OptimizerName | None = None,
         lr: float | None = None,
@@ -249,6 +252,11 @@ class Trainer:
         for item in constraints:
             if not (isinstance(item, tuple) and len(item) == 2):
                 raise TypeError("constraints must be (RewardConstraint, weight) pairs")
+            if not (callable(item[1]) or isinstance(item[1], int | float)):
+                raise TypeError(
+                    "a constraint's weight is a number or a schedule weight(step) -> float, "
+                    f"got {type(item[1]).__name__}"
+                )
         self.score = score
         self.constraints = list(constraints)
         self.steps = steps
@@ -321,15 +329,34 @@ class Trainer:
 
     # ------------------------------------------------------------------ the loop
     def objective(
-        self, score: nn.Module, batch: Batch, mdp: TabularMDP | None
+        self, score: nn.Module, batch: Batch, mdp: TabularMDP | None, step: int = 0
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """``(total, data term, weighted constraints)``."""
+        """``(total, data term, weighted constraints)`` at optimisation step ``step``; each
+        constraint's weighted penalty is kept in ``self.penalties`` (logged as
+        ``loss/constraint/{name}``). A weight may be a schedule, ``weight(step) -> float``
+        (imitation's ``lambda_updater`` habit)."""
         data = self.data_loss(score, batch, mdp)
         constraint = torch.zeros((), dtype=data.dtype, device=data.device)
-        for c, weight in self.constraints:
-            if weight != 0:
-                constraint = constraint + weight * c.penalty(score, batch, mdp).to(data.dtype)
+        self.penalties: dict[str, Tensor] = {}
+        for name, (c, weight) in zip(self.constraint_names(), self.constraints, strict=True):
+            w = constraint_weight(weight, step)
+            if w != 0:
+                term = w * c.penalty(score, batch, mdp).to(data.dtype)
+                self.penalties[name] = term
+                constraint = constraint + term
         return data + constraint, data, constraint
+
+    def constraint_names(self) -> list[str]:
+        """Each constraint's tag name: its ``name``, numbered when two share one."""
+        names = [c.name for c, _ in self.constraints]
+        return [n if names.count(n) == 1 else f"{n}_{i}" for i, n in enumerate(names)]
+
+    def penalty_scalars(self) -> dict[str, float]:
+        """``loss/constraint/{name}`` of the last :meth:`objective` call."""
+        return {
+            f"loss/constraint/{k}": float(v.detach())
+            for k, v in getattr(self, "penalties", {}).items()
+        }
 
     def _make_optimizer(self, params: list[Tensor]) -> torch.optim.Optimizer:
         lr = default_lr(self.optimizer) if self.lr is None else self.lr
@@ -422,7 +449,7 @@ class Trainer:
                 if self.batch_size is not None
                 else batch
             )
-            total, data, constraint = self.objective(score, step_batch, mdp)
+            total, data, constraint = self.objective(score, step_batch, mdp, step_offset + t)
             if not torch.isfinite(total):
                 raise FloatingPointError(
                     f"{self.name}: the objective became {total.item()} at step {t}; "
@@ -446,6 +473,7 @@ class Trainer:
                     "loss/total": value,
                     "loss/margin": data.item(),
                     "loss/constraint": constraint.item(),
+                    **self.penalty_scalars(),
                     "train/grad_norm": grad_norm,
                 }
                 if batch.n_states:
@@ -474,12 +502,22 @@ class Trainer:
             # the iterate after the last step has not been scored yet
             if not minibatches:
                 with torch.no_grad():
-                    value = self.objective(score, batch, mdp)[0].item()
+                    value = self.objective(score, batch, mdp, step_offset + n_steps)[0].item()
                 if _improves(value, best_loss):
                     best_loss, best_state = value, _snapshot(score)
         bar.close()
         if not minibatches:
             score.load_state_dict(best_state)
+
+
+def constraint_weight(weight: ConstraintWeight, step: int) -> float:
+    """A constraint's weight at ``step``: the number, or the schedule's value (finite, >= 0)."""
+    if not callable(weight):
+        return weight
+    value = float(weight(step))
+    if not (math.isfinite(value) and value >= 0):
+        raise ValueError(f"a constraint's weight schedule gave {value} at step {step}")
+    return value
 
 
 def _snapshot(module: nn.Module) -> dict[str, Any]:

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 from lfd_torch.features import StateFeatures
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import BoostedScore, ScoreFunction
-from lfd_torch.trainers.base import Batch, FitResult, _improves
+from lfd_torch.trainers.base import Batch, ConstraintWeight, FitResult, _improves
 from lfd_torch.trainers.classif import ClassifTrainer
 from lfd_torch.trainers.constraints import L1Sparsity, RewardConstraint
 
@@ -52,7 +52,7 @@ class RCALTrainer(ClassifTrainer):
         *,
         lam: float = 0.1,
         classif_steps: int | None = None,
-        extra_constraints: Sequence[tuple[RewardConstraint, float]] = (),
+        extra_constraints: Sequence[tuple[RewardConstraint, ConstraintWeight]] = (),
         warm_start: FitResult | None = None,
         **kwargs: object,
     ) -> None:
@@ -65,7 +65,7 @@ class RCALTrainer(ClassifTrainer):
         super().__init__(constraints=constraints, **kwargs)  # type: ignore[arg-type]
         self.lam = lam
         self.classif_steps = self.steps if classif_steps is None else classif_steps
-        if all(w == 0 for _, w in self.constraints):
+        if all(not callable(w) and w == 0 for _, w in self.constraints):
             self.steps = 0  # the criterion is Classif's: its solution is RCAL's
 
     def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module:
@@ -128,7 +128,7 @@ class BoostedRCALTrainer(ClassifTrainer):
         classif_steps: int | None = None,
         max_depth: int | None = 6,
         step_scale: float = 1.0,
-        extra_constraints: Sequence[tuple[RewardConstraint, float]] = (),
+        extra_constraints: Sequence[tuple[RewardConstraint, ConstraintWeight]] = (),
         **kwargs: object,
     ) -> None:
         if lam < 0:
@@ -165,7 +165,7 @@ class BoostedRCALTrainer(ClassifTrainer):
         design = score.design(points).numpy().astype(np.float32)
         preds: list[Tensor] = []
         self._boost(score, design, preds, position, batch, mdp, self.classif_steps, False, 0)
-        if any(w != 0 for _, w in self.constraints):
+        if any(callable(w) or w != 0 for _, w in self.constraints):
             self._boost(
                 score, design, preds, position, batch, mdp, self.steps, True, self.classif_steps
             )
@@ -200,7 +200,7 @@ class BoostedRCALTrainer(ClassifTrainer):
             q = values.clone().requires_grad_(True)
             point_score = _PointScore(q, position)
             if constrained:  # the base class's objective: data term + weighted constraints
-                total, data, constraint = self.objective(point_score, batch, mdp)
+                total, data, constraint = self.objective(point_score, batch, mdp, offset + t)
             else:  # the Classif warm start
                 total = data = self.data_loss(point_score, batch, mdp)
                 constraint = torch.zeros((), dtype=total.dtype)
@@ -214,6 +214,7 @@ class BoostedRCALTrainer(ClassifTrainer):
                         "loss/total": total.item(),
                         "loss/margin": data.item(),
                         "loss/constraint": constraint.item(),
+                        **(self.penalty_scalars() if constrained else {}),
                     },
                     offset + t,
                 )
