@@ -38,6 +38,7 @@ from lfd_torch.mdp import TabularMDP
 from lfd_torch.npz import DEFAULT_MAX_BYTES, NpzError, read_npz
 
 __all__ = [
+    "Batch",
     "FIELDS",
     "FLAG_FIELDS",
     "ALL_FIELDS",
@@ -438,6 +439,45 @@ def _to_tensor(name: str, x: Any) -> Tensor:
             "int64 and observations as float32 / float64"
         )
     return torch.from_numpy(np.array(arr, copy=True))
+
+
+@dataclass(frozen=True)
+class Batch:
+    """What an algorithm learns from.
+
+    ``expert`` is D_E (its (s, a) pairs are D_CE); ``transitions`` is D_R = D_E ∪ D_NE;
+    ``gamma`` the discount the learner assumes; ``n_states`` is known for tabular problems.
+    """
+
+    expert: Transitions
+    transitions: Transitions
+    n_actions: int
+    gamma: float
+    n_states: int | None = None
+
+    def to(self, device: torch.device | str) -> Batch:
+        return Batch(
+            self.expert.to(device),
+            self.transitions.to(device),
+            self.n_actions,
+            self.gamma,
+            self.n_states,
+        )
+
+    def sample(self, size: int, generator: torch.Generator) -> Batch:
+        """A minibatch: ``size`` expert pairs and ``size`` transitions of D_R, each drawn
+        uniformly with replacement (all of a set when it is no larger than ``size``)."""
+
+        def draw(data: Transitions) -> Transitions:
+            n = len(data)
+            if n <= size:
+                return data
+            index = torch.randint(n, (size,), generator=generator)
+            return data.select(index.to(data.device))
+
+        return Batch(
+            draw(self.expert), draw(self.transitions), self.n_actions, self.gamma, self.n_states
+        )
 
 
 # --------------------------------------------------------------------------- sampling

@@ -5,16 +5,24 @@ All are differentiable through autograd; the max inside each is handled as a sub
 
 from __future__ import annotations
 
-import torch
-from torch import Tensor
+from typing import TYPE_CHECKING, cast
 
+import torch
+from torch import Tensor, nn
+
+from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.setpolicy import greedy_policy
+
+if TYPE_CHECKING:
+    from lfd_torch.data import Batch
+    from lfd_torch.scores import ScoreFunction
 
 __all__ = [
     "margin_matrix",
     "large_margin",
     "sampled_bellman_residual",
     "expected_accuracy",
+    "implied_reward",
 ]
 
 
@@ -53,3 +61,13 @@ def expected_accuracy(scores: Tensor, actions: Tensor) -> float:
     action: 1 only when every expert action is the unique greedy action of its state."""
     pi = greedy_policy(scores.detach().to(torch.float64))
     return float(pi.gather(-1, actions.long().unsqueeze(-1)).mean())
+
+
+def implied_reward(score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
+    """``J*Q``: ``[S, A]`` exactly when ``mdp`` is given, else ``[N_R]`` sampled on D_R."""
+    if mdp is not None:
+        # a score function's table (nn.Module types its other attributes Tensor | Module)
+        return j_star(mdp, cast("ScoreFunction", score).table(mdp.n_states))
+    d_r = batch.transitions
+    q_sa = score(d_r.states).gather(-1, d_r.actions.unsqueeze(-1)).squeeze(-1)
+    return sampled_bellman_residual(q_sa, score(d_r.next_states), batch.gamma, d_r.terminated)

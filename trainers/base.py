@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
-from lfd_torch.data import Transitions
+from lfd_torch.data import Batch
 from lfd_torch.logging import RunLogger
 from lfd_torch.losses import expected_accuracy
 from lfd_torch.mdp import TabularMDP
@@ -97,45 +97,6 @@ def optim_defaults(score: nn.Module | None) -> OptimDefaults:
     from lfd_torch.scores import MLPScore
 
     return NEURAL_DEFAULTS if isinstance(score, MLPScore) else LINEAR_DEFAULTS
-
-
-@dataclass(frozen=True)
-class Batch:
-    """What an algorithm learns from.
-
-    ``expert`` is D_E (its (s, a) pairs are D_CE); ``transitions`` is D_R = D_E ∪ D_NE;
-    ``gamma`` the discount the learner assumes; ``n_states`` is known for tabular problems.
-    """
-
-    expert: Transitions
-    transitions: Transitions
-    n_actions: int
-    gamma: float
-    n_states: int | None = None
-
-    def to(self, device: torch.device | str) -> Batch:
-        return Batch(
-            self.expert.to(device),
-            self.transitions.to(device),
-            self.n_actions,
-            self.gamma,
-            self.n_states,
-        )
-
-    def sample(self, size: int, generator: torch.Generator) -> Batch:
-        """A minibatch: ``size`` expert pairs and ``size`` transitions of D_R, each drawn
-        uniformly with replacement (all of a set when it is no larger than ``size``)."""
-
-        def draw(data: Transitions) -> Transitions:
-            n = len(data)
-            if n <= size:
-                return data
-            index = torch.randint(n, (size,), generator=generator)
-            return data.select(index.to(data.device))
-
-        return Batch(
-            draw(self.expert), draw(self.transitions), self.n_actions, self.gamma, self.n_states
-        )
 
 
 @dataclass

@@ -10,27 +10,15 @@ RCAL is "large margin + :class:`L1Sparsity`". Add a constraint by subclassing
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import cast
 
 import torch
 from torch import Tensor, nn
 
-from lfd_torch.losses import sampled_bellman_residual
-from lfd_torch.mdp import TabularMDP, j_star
-from lfd_torch.scores import ScoreFunction
-from lfd_torch.trainers.base import Batch
+from lfd_torch.data import Batch
+from lfd_torch.losses import implied_reward
+from lfd_torch.mdp import TabularMDP
 
 __all__ = ["RewardConstraint", "implied_reward", "L1Sparsity", "L2Reward", "StateOnlyReward"]
-
-
-def implied_reward(score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
-    """``J*Q``: ``[S, A]`` exactly when ``mdp`` is given, else ``[N_R]`` sampled on D_R."""
-    if mdp is not None:
-        # a score function's table (nn.Module types its other attributes Tensor | Module)
-        return j_star(mdp, cast(ScoreFunction, score).table(mdp.n_states))
-    d_r = batch.transitions
-    q_sa = score(d_r.states).gather(-1, d_r.actions.unsqueeze(-1)).squeeze(-1)
-    return sampled_bellman_residual(q_sa, score(d_r.next_states), batch.gamma, d_r.terminated)
 
 
 class RewardConstraint(ABC):
