@@ -117,7 +117,6 @@ def read_npz(
             if wanted is None or key in wanted:
                 selected.append((key, info))
         total = 0
-        headers = {}
         for key, info in selected:
             try:
                 with archive.open(info) as f:
@@ -125,10 +124,7 @@ def read_npz(
             except NpzError:
                 raise
             except Exception as err:  # zlib, CRC, truncation: a damaged member
-                raise NpzError(
-                    f"cannot read {str(path)!r}: member {info.filename!r} is damaged "
-                    f"({type(err).__name__}: {err}); re-create the file"
-                ) from None
+                raise _damaged(path, info, err) from None
             if dtype.hasobject:
                 raise NpzError(
                     f"{str(path)!r}: {key!r} is an object array (pickled data), which is never "
@@ -141,18 +137,18 @@ def read_npz(
                     f"(at {key!r}, shape {tuple(shape)}); refusing to inflate it (raise "
                     "max_bytes to read it anyway)"
                 )
-            headers[key] = (shape, dtype)
         out: dict[str, np.ndarray] = {}
         for key, info in selected:
             try:
                 with archive.open(info) as f:
-                    arr = np.lib.format.read_array(f, allow_pickle=False)
+                    out[key] = np.lib.format.read_array(f, allow_pickle=False)
             except Exception as err:
-                raise NpzError(
-                    f"cannot read {str(path)!r}: member {info.filename!r} is damaged "
-                    f"({type(err).__name__}: {err}); re-create the file"
-                ) from None
-            if arr.shape != tuple(headers[key][0]):  # pragma: no cover - read_array checks this
-                raise NpzError(f"{str(path)!r}: {key!r} does not match its declared shape")
-            out[key] = arr
+                raise _damaged(path, info, err) from None
     return out
+
+
+def _damaged(path: Path, info: zipfile.ZipInfo, err: Exception) -> NpzError:
+    return NpzError(
+        f"cannot read {str(path)!r}: member {info.filename!r} is damaged "
+        f"({type(err).__name__}: {err}); re-create the file"
+    )

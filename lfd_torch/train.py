@@ -328,7 +328,8 @@ class Problem:
     env: Any = None
     obs_dim: int | None = None
     save_mdp: Callable[[Path], Any] | None = None
-    garnet: Any = None  # the source Garnet (Garnet runs), for transfer targets
+    garnet: Any = None  # the source Garnet (Garnet runs)
+    transfer: Any = None  # the target Garnet of --transfer-seed / --transfer-gamma
 
 
 def _garnet_problem(cfg: TrainConfig) -> Problem:
@@ -342,7 +343,7 @@ def _garnet_problem(cfg: TrainConfig) -> Problem:
     garnet = make_garnet(cfg.n_dims, gamma=cfg.gamma, seed=cfg.garnet_seed)
     rng = np.random.default_rng(cfg.seed)
     if cfg.demos is not None:
-        expert = first_episodes(_load_demos(cfg.demos, garnet.n_states, garnet.n_actions), cfg)
+        expert = first_episodes(load_demos(cfg.demos, garnet.n_states, garnet.n_actions), cfg)
     else:
         expert = sample_mdp(
             garnet.mdp,
@@ -423,10 +424,6 @@ def first_episodes(data: Transitions, cfg: TrainConfig) -> Transitions:
             f"--demo-episodes {cfg.demo_episodes}: --demos holds only {len(ids)} trajectories"
         )
     return data.select(torch.isin(data.trajectory_ids, ids[: cfg.demo_episodes]))
-
-
-def _load_demos(path: str, n_states: int | None, n_actions: int) -> Transitions:
-    return load_demos(path, n_states, n_actions)
 
 
 def make_env(cfg: TrainConfig) -> Any:
@@ -516,7 +513,13 @@ def _env_nonexpert(
 
 
 def make_problem(cfg: TrainConfig) -> Problem:
-    return _garnet_problem(cfg) if cfg.env == GARNET_ENV else _env_problem(cfg)
+    problem = _garnet_problem(cfg) if cfg.env == GARNET_ENV else _env_problem(cfg)
+    if cfg.transfer_seed is not None or cfg.transfer_gamma is not None:
+        # the target of docs/spec.md section 9, built once: scored by fit_problem, saved by run
+        problem.transfer = problem.garnet.transferred(
+            seed=cfg.transfer_seed, gamma=cfg.transfer_gamma
+        )
+    return problem
 
 
 # ------------------------------------------------------------------------------------ learner
@@ -804,9 +807,8 @@ def fit_problem(
 
         scored, returns = score_policy(cfg, problem, act)
         metrics.update(scored, eval_returns=returns.tolist())
-    target = transfer_target(cfg, problem)
-    if target is not None:
-        metrics["T_transfer"] = transfer_score(target, result)
+    if problem.transfer is not None:
+        metrics["T_transfer"] = transfer_score(problem.transfer, result)
     if result.reward_model is not None and reoptimises(cfg, problem):
         # the reward scored without a model: re-optimised by an RL agent, its true return
         from lfd_torch.rewards import reoptimise
@@ -839,16 +841,6 @@ def reoptimises(cfg: TrainConfig, problem: Problem) -> bool:
     if cfg.reoptimise is not None:
         return cfg.reoptimise
     return cfg.algo == "csi" and problem.mdp is None and problem.env is not None
-
-
-def transfer_target(cfg: TrainConfig, problem: Problem) -> Any:
-    """The Garnet of ``--transfer-seed`` / ``--transfer-gamma`` (docs/spec.md section 9), or
-    None when the run asks for no transfer."""
-    if cfg.transfer_seed is None and cfg.transfer_gamma is None:
-        return None
-    if problem.garnet is None:
-        raise UsageError("--transfer-seed / --transfer-gamma need a Garnet run")
-    return problem.garnet.transferred(seed=cfg.transfer_seed, gamma=cfg.transfer_gamma)
 
 
 def transfer_score(target: Any, result: Any) -> float:
@@ -908,8 +900,8 @@ def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
     )
 
 
-MAX_STATES = 10**5
-"""The largest Garnet a run builds (d = 5); larger grids are refused before any work."""
+MAX_N_DIMS = 5
+"""The largest Garnet a run builds (d = 5: 100,000 states); larger grids are refused."""
 
 MAX_NETWORK_PARAMETERS = 50_000_000
 """The largest MLP (in parameters) a run builds, about 200 MB of float32 weights."""
@@ -932,7 +924,7 @@ def check_config(cfg: TrainConfig) -> None:
         raise UsageError(f"--lr {cfg.lr}: must be > 0")
     if cfg.patience is not None and cfg.patience < 1:
         raise UsageError(f"--patience {cfg.patience}: must be >= 1 (leave it out: no early stop)")
-    if cfg.env == GARNET_ENV and not (1 <= cfg.n_dims <= 5 and 10**cfg.n_dims <= MAX_STATES):
+    if cfg.env == GARNET_ENV and not 1 <= cfg.n_dims <= MAX_N_DIMS:
         raise UsageError(
             f"--n-dims {cfg.n_dims}: must be 1 to 5 (N_S = 10^d states; d = 5 is 100,000 "
             "states, the largest Garnet a run builds)"
@@ -979,9 +971,7 @@ def check_config(cfg: TrainConfig) -> None:
             f"--batch-size applies to gradient learners (classif, rcal, csi with --score linear "
             f"or mlp), not to --algo {cfg.algo} --score {cfg.score}"
         )
-    if cfg.weight_decay is not None and not (
-        np.isfinite(cfg.weight_decay) and cfg.weight_decay >= 0
-    ):
+    if cfg.weight_decay is not None and cfg.weight_decay < 0:
         raise UsageError(f"--weight-decay {cfg.weight_decay}: must be finite and >= 0")
     if cfg.weight_decay and resolved_optim(cfg)["optimizer"] != "adam":
         raise UsageError("--weight-decay needs --optimizer adam (the subgradient takes none)")
@@ -992,9 +982,7 @@ def check_config(cfg: TrainConfig) -> None:
             "--transfer-seed and --transfer-gamma score a run exactly on a changed Garnet; "
             f"--env {cfg.env} has no model to change"
         )
-    if cfg.transfer_gamma is not None and not (
-        np.isfinite(cfg.transfer_gamma) and 0 <= cfg.transfer_gamma < 1
-    ):
+    if cfg.transfer_gamma is not None and not 0 <= cfg.transfer_gamma < 1:
         raise UsageError(f"--transfer-gamma {cfg.transfer_gamma}: must be in [0, 1)")
     if cfg.demo_episodes is not None and cfg.demo_episodes < 1:
         raise UsageError(f"--demo-episodes {cfg.demo_episodes}: must be >= 1")
@@ -1043,9 +1031,8 @@ def run(cfg: TrainConfig) -> dict[str, Any]:
             np.save(tmp / "reward.npy", result.reward.detach().cpu().numpy())
         if problem.save_mdp is not None:
             problem.save_mdp(tmp / "mdp.npz")
-        target = transfer_target(cfg, problem)
-        if target is not None:
-            target.save(tmp / "mdp_transfer.npz")
+        if problem.transfer is not None:
+            problem.transfer.save(tmp / "mdp_transfer.npz")
         if result.score is not None:
             torch.save(result.score.state_dict(), tmp / "score.pt")
         if result.reward_model is not None:

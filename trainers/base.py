@@ -419,12 +419,11 @@ class Trainer:
             total.backward()
             value = total.item()
             # the objective at the current iterate is known before the step: keep the best
-            if minibatches:
-                pass  # the last iterate is kept
-            elif _improves(value, best_loss):
-                best_loss, best_state, since_best = value, _snapshot(score), 0
-            else:
-                since_best += 1
+            if not minibatches:  # with minibatches the last iterate is kept
+                if _improves(value, best_loss):
+                    best_loss, best_state, since_best = value, _snapshot(score), 0
+                else:
+                    since_best += 1
             if t % self.log_every == 0 or t == n_steps - 1:
                 grad_norm = math.sqrt(
                     sum(float((p.grad.double() ** 2).sum()) for p in params if p.grad is not None)

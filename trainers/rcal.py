@@ -12,7 +12,6 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
-from typing import cast
 
 import numpy as np
 import torch
@@ -74,13 +73,8 @@ class RCALTrainer(ClassifTrainer):
             warm_score = self.warm_start.score
             assert warm_score is not None  # checked in __init__
             return copy.deepcopy(warm_score)
-        warm = self.clone(
-            ClassifTrainer,
-            # a copy of the ScoreFunction given at init (Trainer.build_score returns nn.Module)
-            score=cast("ScoreFunction | None", super().build_score(batch, mdp)),
-            steps=self.classif_steps,
-            constraints=(),
-        )
+        # the clone starts from the score given at init (its own fit copies it)
+        warm = self.clone(ClassifTrainer, steps=self.classif_steps, constraints=())
         score = warm.fit(batch, mdp=mdp).score
         assert score is not None
         return score
