@@ -187,8 +187,8 @@ def reoptimise(
     except ImportError as err:
         raise ImportError(RL_EXTRA_MESSAGE) from err
     hp = dict(DQN_HYPERPARAMS.get(task, DQN_HYPERPARAMS["CartPole-v1"]))
-    total = int(hp.pop("n_timesteps")) if steps is None else int(steps)
-    hp.pop("n_timesteps", None)
+    zoo_steps = int(hp.pop("n_timesteps"))
+    total = zoo_steps if steps is None else int(steps)
     net_arch = hp.pop("net_arch")
     if gamma is not None:
         hp["gamma"] = gamma
