@@ -769,15 +769,61 @@ def fit_problem(
     calls this once per algorithm on one shared problem.
     """
     logger = logger or RunLogger(None)
-    trainer = make_trainer(cfg, problem, logger, step1=step1)
+    trainer, batch, model = _fit_inputs(cfg, problem, logger, step1)
+    evaluator = evaluator or Evaluator(problem.mdp)
+    result = trainer.fit(batch, mdp=model, evaluate=evaluator.policy)
+    return result, _scored(cfg, problem, trainer, result, logger, evaluator)
+
+
+def fit_problems(
+    cfgs: list[TrainConfig],
+    problems: list[Problem],
+    evaluators: list[Evaluator],
+    step1s: list[Any | None] | None = None,
+) -> list[tuple[Any, dict[str, Any]]]:
+    """:func:`fit_problem` of each ``(cfgs[i], problems[i])``, the gradient learners' loops
+    run as one batched program where they can share one
+    (:func:`lfd_torch.trainers.batched.fit_many`): the same results, to rounding. No logger."""
+    from lfd_torch.trainers.batched import fit_many
+
+    step1s = [None] * len(cfgs) if step1s is None else step1s
+    logger = RunLogger(None)
+    inputs = [_fit_inputs(c, p, logger, s) for c, p, s in zip(cfgs, problems, step1s, strict=True)]
+    results = fit_many(
+        [t for t, _, _ in inputs],
+        [b for _, b, _ in inputs],
+        mdps=[m for _, _, m in inputs],
+        evaluates=[e.policy for e in evaluators],
+    )
+    return [
+        (r, _scored(c, p, t, r, logger, e))
+        for c, p, (t, _, _), r, e in zip(cfgs, problems, inputs, results, evaluators, strict=True)
+    ]
+
+
+def _fit_inputs(
+    cfg: TrainConfig, problem: Problem, logger: RunLogger, step1: Any | None
+) -> tuple[Any, Any, TabularMDP | None]:
+    """The trainer, its :class:`~lfd_torch.data.Batch` and the model it may see."""
     from lfd_torch.trainers import Batch
 
+    trainer = make_trainer(cfg, problem, logger, step1=step1)
     batch = Batch(
         problem.expert, problem.transitions, problem.n_actions, problem.gamma, problem.n_states
     )
     model = problem.mdp if (cfg.known_dynamics and problem.mdp is not None) else None
-    evaluator = evaluator or Evaluator(problem.mdp)
-    result = trainer.fit(batch, mdp=model, evaluate=evaluator.policy)
+    return trainer, batch, model
+
+
+def _scored(
+    cfg: TrainConfig,
+    problem: Problem,
+    trainer: Any,
+    result: Any,
+    logger: RunLogger,
+    evaluator: Evaluator,
+) -> dict[str, Any]:
+    """The metrics of a fitted ``result``: T on the true model, rollouts, transfer, RL."""
     metrics = dict(result.metrics)
     if result.reward is not None and problem.mdp is not None:
         # IRL: the paper's T re-optimises the learned reward exactly with the true model
@@ -832,7 +878,7 @@ def fit_problem(
         returns = rollout_returns(problem.env, agent_act, cfg.eval_episodes, eval_seed(cfg))
         metrics["reward_return_mean"] = float(returns.mean())
         metrics["reward_return_std"] = float(returns.std())
-    return result, metrics
+    return metrics
 
 
 def reoptimises(cfg: TrainConfig, problem: Problem) -> bool:

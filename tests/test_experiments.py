@@ -199,9 +199,9 @@ def test_a_learner_reusing_a_fit_of_its_unit_equals_one_fitting_its_own(
 
     fits = []
     cls = getattr(trainers, fitter)
-    original = cls.fit
+    original = cls._begin  # every fit starts there: Trainer.fit and the batched fit_many
     monkeypatch.setattr(
-        cls, "fit", lambda self, *a, **k: fits.append(type(self)) or original(self, *a, **k)
+        cls, "_begin", lambda self, *a, **k: fits.append(type(self)) or original(self, *a, **k)
     )
     base = {**TINY.to_json(), "figures": (figure,), "h_grid": (5, 10), "boost_steps": 8}
     both = run_unit(Sweep(**{**base, "algorithms": (base_algo, user)}), Unit(figure, 0, 1), "x")
@@ -415,13 +415,13 @@ def test_each_figure_gives_its_learners_the_specs_setting(
     def trainer_spy(cfg, problem, logger, step1=None):
         seen.append({"cfg": cfg, "features": set()})
         trainer = make_trainer(cfg, problem, logger, step1=step1)
-        fit, row = trainer.fit, seen[-1]
+        begin, row = trainer._begin, seen[-1]  # every fit starts there (fit, fit_many)
 
-        def fit_spy(batch, mdp=None, **kwargs):
+        def begin_spy(batch, mdp, evaluate):
             row["model"] = mdp is not None
-            return fit(batch, mdp=mdp, **kwargs)
+            return begin(batch, mdp, evaluate)
 
-        trainer.fit = fit_spy
+        trainer._begin = begin_spy
         return trainer
 
     monkeypatch.setattr(train, "make_trainer", trainer_spy)

@@ -341,6 +341,31 @@ class Trainer:
         objective (the authors keep the smallest subgradient norm; the best objective reaches a
         loss at least as low, which is what SPEC section 7 asks of an optimiser).
         """
+        run = self._begin(batch, mdp, evaluate)
+        if run.optimises:
+            t0 = time.perf_counter()
+            assert run.score is not None
+            self._optimise(
+                run.score,
+                run.params,
+                run.batch,
+                run.mdp,
+                run.evaluate,
+                run.history,
+                self.log_offset,
+            )
+            run.shared_seconds = time.perf_counter() - t0
+        return self._end(run)
+
+    def _begin(
+        self,
+        batch: Batch,
+        mdp: TabularMDP | None,
+        evaluate: Callable[[Tensor], dict[str, float]] | None,
+    ) -> _Run:
+        """:meth:`fit` up to the torch loop: seeding, device, :meth:`build_score`. Shared with
+        :func:`lfd_torch.trainers.batched.fit_many`, which runs the loop of many fits as one
+        program between this and :meth:`_end`."""
         start = time.perf_counter()
         evaluate = self._timed(evaluate)
         self.generator = seed_everything(self.seed)
@@ -348,14 +373,22 @@ class Trainer:
         batch = batch.to(self.device)
         mdp = None if mdp is None else mdp.to(self.device)
         score = self.build_score(batch, mdp)
-        history: list[dict[str, float]] = []
+        params: list[Tensor] = []
         if score is not None:
             score = score.to(self.device)
-            params: list[Tensor] = [p for p in score.parameters() if p.requires_grad]
-            if params and self.gradient_steps() > 0:
-                self._optimise(score, params, batch, mdp, evaluate, history, self.log_offset)
+            params = [p for p in score.parameters() if p.requires_grad]
+        run = _Run(batch, mdp, score, params, evaluate)
+        run.optimises = score is not None and bool(params) and self.gradient_steps() > 0
+        run.own_seconds = time.perf_counter() - start
+        return run
+
+    def _end(self, run: _Run) -> FitResult:
+        """:meth:`fit` after the torch loop: :meth:`finish`, the metrics, the final
+        evaluation and the learner's seconds."""
+        start = time.perf_counter()
+        batch, mdp, score, evaluate = run.batch, run.mdp, run.score, run.evaluate
         result = self.finish(score, batch, mdp)
-        result.history = history + result.history
+        result.history = run.history + result.history
         if result.score is not None:
             with torch.no_grad():
                 scores = result.score(batch.expert.states)
@@ -367,8 +400,10 @@ class Trainer:
                 {f"eval/{k}": v for k, v in final.items()},
                 self.log_offset + self.gradient_steps(),
             )
-        # the learner's time: the evaluations on the true model are not part of it
-        result.metrics["seconds"] = time.perf_counter() - start - self._eval_seconds
+        # the learner's time: the evaluations on the true model are not part of it; a fit of
+        # fit_many counts its share of the batched loop
+        own = run.own_seconds + time.perf_counter() - start
+        result.metrics["seconds"] = own + run.shared_seconds - self._eval_seconds
         return result
 
     def _timed(
@@ -468,6 +503,21 @@ class Trainer:
         bar.close()
         if not minibatches:
             score.load_state_dict(best_state)
+
+
+@dataclass
+class _Run:
+    """One fit between :meth:`Trainer._begin` and :meth:`Trainer._end`."""
+
+    batch: Batch
+    mdp: TabularMDP | None
+    score: nn.Module | None
+    params: list[Tensor]
+    evaluate: Callable[[Tensor], dict[str, float]] | None
+    history: list[dict[str, float]] = field(default_factory=list)
+    optimises: bool = False
+    own_seconds: float = 0.0  # this fit's own work, evaluations included (they are subtracted)
+    shared_seconds: float = 0.0  # the torch loop: its own, or its share of a batched one
 
 
 def constraint_weight(weight: ConstraintWeight, step: int) -> float:

@@ -246,48 +246,50 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
     import torch
 
     from lfd_torch.envs import make_garnet
-    from lfd_torch.train import Evaluator, fit_problem, garnet_problem
+    from lfd_torch.train import Evaluator, fit_problems, garnet_problem
 
     torch.set_num_threads(threads)
     fig = FIGURES[unit.figure]
     # the Garnet depends on (figure's d, p) only: figures 7-10 share their d=2 Garnets
     garnet = make_garnet(fig.d, gamma=sweep.gamma, seed=unit.garnet)
     evaluator = Evaluator(garnet.mdp)
-    records: list[dict[str, Any]] = []
-    for h_e in sweep.h_grid:
-        seed = data_seed(sweep, unit, h_e)
-        d_e, d_ne = unit_data(sweep, unit, garnet, h_e)
-        problem = garnet_problem(garnet, d_e, d_ne, sweep.gamma)
-        # fits run on this data set, by config, with their seconds (reused fits included)
-        fitted: dict[str, tuple[Any, float]] = {}
-        for name in sweep.algorithms:
-            cfg = unit_config(sweep, unit, name, h_e)
-            # a learner that builds on another's fit takes the run of the same fit on the same
-            # data: CSI the RCAL run (SPEC section 8: "CSI reuses that score function"), linear
-            # RCAL the Classif run it starts from. Same learner, settings, seed and data: the
-            # same fit; the seconds count it
-            step1, step1_seconds = fitted.get(_builds_on(cfg) or "", (None, 0.0))
-            result, m = fit_problem(cfg, problem, evaluator=evaluator, step1=step1)
-            seconds = m["seconds"] + step1_seconds  # a chain of reuses adds up
-            fitted[_fit_key(cfg)] = (result, seconds)
-            records.append(
-                {
-                    "figure": unit.figure,
-                    "setting": fig.setting,
-                    "d": fig.d,
-                    "algo": name,
-                    "H_E": h_e,
-                    "garnet": unit.garnet,
-                    "dataset": unit.dataset,
-                    "T": m["T"],
-                    "T_policy": m.get("T_policy"),
-                    "T_mixture": m.get("T_mixture"),
-                    "seconds": seconds,
-                    "seed": seed,
-                    "config_hash": config_hash,
-                }
-            )
-    return records
+    grid = list(sweep.h_grid)
+    problems = [
+        garnet_problem(garnet, *unit_data(sweep, unit, garnet, h), sweep.gamma) for h in grid
+    ]
+    # fits run on each data set, by config, with their seconds (reused fits included)
+    fitted: list[dict[str, tuple[Any, float]]] = [{} for _ in grid]
+    found: dict[tuple[int, str], dict[str, Any]] = {}
+    for name in sweep.algorithms:
+        # one algorithm over the whole H_E grid at once: the gradient learners' loops run as
+        # one batched program (train.fit_problems; the same results as one by one, to rounding)
+        cfgs = [unit_config(sweep, unit, name, h) for h in grid]
+        # a learner that builds on another's fit takes the run of the same fit on the same
+        # data: CSI the RCAL run (SPEC section 8: "CSI reuses that score function"), linear
+        # RCAL the Classif run it starts from. Same learner, settings, seed and data: the
+        # same fit; the seconds count it
+        step1 = [fitted[j].get(_builds_on(c) or "", (None, 0.0)) for j, c in enumerate(cfgs)]
+        outs = fit_problems(cfgs, problems, [evaluator] * len(grid), [s for s, _ in step1])
+        for j, (h_e, cfg, (result, m)) in enumerate(zip(grid, cfgs, outs, strict=True)):
+            seconds = m["seconds"] + step1[j][1]  # a chain of reuses adds up
+            fitted[j][_fit_key(cfg)] = (result, seconds)
+            found[(h_e, name)] = {
+                "figure": unit.figure,
+                "setting": fig.setting,
+                "d": fig.d,
+                "algo": name,
+                "H_E": h_e,
+                "garnet": unit.garnet,
+                "dataset": unit.dataset,
+                "T": m["T"],
+                "T_policy": m.get("T_policy"),
+                "T_mixture": m.get("T_mixture"),
+                "seconds": seconds,
+                "seed": data_seed(sweep, unit, h_e),
+                "config_hash": config_hash,
+            }
+    # the records in the order they always had: by H_E, then by algorithm
+    return [found[(h, name)] for h in grid for name in sweep.algorithms]
 
 
 def _fit_key(cfg: Any, algo: str | None = None) -> str:
