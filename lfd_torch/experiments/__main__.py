@@ -20,7 +20,13 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from lfd_torch.experiments.figures import ALGORITHMS, PRESETS, Sweep
+from lfd_torch.experiments.figures import (
+    ALGORITHMS,
+    EXTRA_ALGORITHMS,
+    PRESETS,
+    Sweep,
+    constrained_lines,
+)
 from lfd_torch.experiments.runner import (
     CorruptResults,
     SweepLocked,
@@ -57,7 +63,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--figure", default="all", help="6, 7, 8, 9, 10, a comma list, or all")
     p.add_argument("--preset", default="quick", choices=sorted(PRESETS))
-    p.add_argument("--algorithms", default=None, help=f"comma list from {','.join(ALGORITHMS)}")
+    p.add_argument(
+        "--algorithms",
+        default=None,
+        help=f"comma list from {','.join((*ALGORITHMS, *EXTRA_ALGORITHMS))}, or BASE+PRIOR "
+        "lines (BASE one of RCAL, RCAL-linear, CSI, CSI-linear; PRIOR a --constraint of "
+        "python -m lfd_torch.train, e.g. CSI+state-only:10)",
+    )
+    p.add_argument(
+        "--constraints",
+        default=None,
+        help="comma list of reward priors NAME[:WEIGHT]: each adds the lines CSI+PRIOR and "
+        "CSI-linear+PRIOR to the figures (e.g. state-only: the state-only prior at its default "
+        "weight 10)",
+    )
     p.add_argument("--h-grid", default=None, help="H_E values, e.g. 5,10,20,50,100,200")
     for name in (
         "n_garnets",
@@ -106,6 +125,12 @@ def sweep_from_args(args: argparse.Namespace) -> Sweep:
         values["figures"] = _ints(args.figure, "--figure")
     if args.algorithms:
         values["algorithms"] = tuple(a.strip() for a in args.algorithms.split(",") if a.strip())
+    if args.constraints:
+        priors = tuple(c.strip() for c in args.constraints.split(",") if c.strip())
+        if not priors:
+            raise ValueError("--constraints names nothing")
+        base = tuple(values.get("algorithms", ALGORITHMS))
+        values["algorithms"] = base + constrained_lines(priors)
     if args.h_grid:
         values["h_grid"] = _ints(args.h_grid, "--h-grid")
     for f in dataclasses.fields(Sweep):

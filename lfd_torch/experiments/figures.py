@@ -8,7 +8,17 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["FigureSpec", "FIGURES", "ALGORITHMS", "Sweep", "PRESETS", "algorithm_overrides"]
+__all__ = [
+    "FigureSpec",
+    "FIGURES",
+    "ALGORITHMS",
+    "EXTRA_ALGORITHMS",
+    "CONSTRAINABLE",
+    "Sweep",
+    "PRESETS",
+    "algorithm_overrides",
+    "constrained_lines",
+]
 
 
 @dataclass(frozen=True)
@@ -47,8 +57,41 @@ ALGORITHMS: tuple[str, ...] = (
 )
 
 
+# lines a sweep may add (--algorithms, --constraints), not in the paper's figures: CSI over
+# linear RCAL's score function (the head as CSI's)
+EXTRA_ALGORITHMS: tuple[str, ...] = ("CSI-linear",)
+
+# the RCAL-family lines a reward prior can be added to: "CSI+state-only", "RCAL-linear+l2:1"
+CONSTRAINABLE: tuple[str, ...] = ("RCAL", "RCAL-linear", "CSI", "CSI-linear")
+
+
+def constrained_lines(constraints: tuple[str, ...]) -> tuple[str, ...]:
+    """The lines ``--constraints`` adds: CSI (boosted) and CSI-linear, each with every prior of
+    ``constraints`` (``NAME[:WEIGHT]``, as ``python -m lfd_torch.train --constraint``)."""
+    return tuple(f"{base}+{c}" for c in constraints for base in ("CSI", "CSI-linear"))
+
+
 def algorithm_overrides(name: str, fig: FigureSpec) -> dict[str, Any]:
-    """The ``TrainConfig`` fields that make ``name`` in figure ``fig``."""
+    """The ``TrainConfig`` fields that make ``name`` in figure ``fig``: a paper algorithm, an
+    extra line, or an RCAL-family line with reward priors, ``BASE+PRIOR[+PRIOR...]`` where
+    a prior is ``NAME[:WEIGHT]`` of ``--constraint`` (``CSI+state-only``: CSI whose RCAL step
+    carries the state-only prior at its default weight)."""
+    base, *priors = name.split("+")
+    if priors:
+        if base not in CONSTRAINABLE:
+            raise ValueError(
+                f"{name}: a reward prior goes on an RCAL-family line ({', '.join(CONSTRAINABLE)}),"
+                f" not on {base}"
+            )
+        if not all(priors):
+            raise ValueError(f"{name}: an empty prior between '+' signs")
+        from lfd_torch.train import TrainConfig, UsageError, parse_constraints
+
+        try:  # the names and weights, as the CLI's --constraint checks them
+            parse_constraints(TrainConfig(constraint=list(priors)))
+        except UsageError as err:
+            raise ValueError(f"{name}: {err}") from None
+        return {**algorithm_overrides(base, fig), "constraint": list(priors)}
     basis = {"features": fig.basis, "known_dynamics": fig.known_dynamics}
     table: dict[str, dict[str, Any]] = {
         "Classif": {"algo": "classif", "score": "linear"},
@@ -61,13 +104,23 @@ def algorithm_overrides(name: str, fig: FigureSpec) -> dict[str, Any]:
             "score": "boosted",
             "csi_head": "exact" if fig.known_dynamics else "tree",
         },
+        "CSI-linear": {
+            "algo": "csi",
+            "csi_score": "rcal",
+            "score": "linear",
+            "csi_head": "exact" if fig.known_dynamics else "tree",
+        },
         "SCIRL": {"algo": "scirl"},
         "Proj": {"algo": "proj"},
         "MWAL": {"algo": "mwal"},
         "MMP": {"algo": "mmp"},
     }
     if name not in table:
-        raise ValueError(f"unknown algorithm {name!r}; choose from {', '.join(ALGORITHMS)}")
+        known = ", ".join((*ALGORITHMS, *EXTRA_ALGORITHMS))
+        raise ValueError(
+            f"unknown algorithm {name!r}; choose from {known}, or BASE+PRIOR with BASE one of "
+            f"{', '.join(CONSTRAINABLE)}"
+        )
     return {**basis, **table[name]}
 
 

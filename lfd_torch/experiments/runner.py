@@ -259,20 +259,36 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
     ]
     # fits run on each data set, by config, with their seconds (reused fits included)
     fitted: list[dict[str, tuple[Any, float]]] = [{} for _ in grid]
+
+    def fit_line(cfgs: list[Any], where: list[int]) -> list[tuple[Any, dict[str, Any], float]]:
+        """Fit ``cfgs[i]`` on ``problems[where[i]]``, all at once: the gradient learners' loops
+        run as one batched program (train.fit_problems; the same results as one by one, to
+        rounding). A learner that builds on another's fit takes the fit of the same learner,
+        settings and data: CSI the RCAL run (SPEC section 8: "CSI reuses that score
+        function"), linear RCAL the Classif run it starts from; one not fitted yet (a line the
+        sweep lacks, e.g. the RCAL step of CSI+state-only) is fitted first, all at once too.
+        The seconds count the fits reused (a chain of reuses adds up)."""
+        keys = [_builds_on(c) for c in cfgs]
+        missing = [i for i, k in enumerate(keys) if k and k not in fitted[where[i]]]
+        if missing:
+            fit_line([_base_config(cfgs[i]) for i in missing], [where[i] for i in missing])
+        step1 = [fitted[j].get(k or "", (None, 0.0)) for j, k in zip(where, keys, strict=True)]
+        outs = fit_problems(
+            cfgs, [problems[j] for j in where], [evaluator] * len(cfgs), [r for r, _ in step1]
+        )
+        done = []
+        for j, cfg, (result, m), (_, before) in zip(where, cfgs, outs, step1, strict=True):
+            seconds = m["seconds"] + before
+            fitted[j][_fit_key(cfg)] = (result, seconds)
+            done.append((result, m, seconds))
+        return done
+
     found: dict[tuple[int, str], dict[str, Any]] = {}
     for name in sweep.algorithms:
-        # one algorithm over the whole H_E grid at once: the gradient learners' loops run as
-        # one batched program (train.fit_problems; the same results as one by one, to rounding)
+        # one algorithm over the whole H_E grid at once
         cfgs = [unit_config(sweep, unit, name, h) for h in grid]
-        # a learner that builds on another's fit takes the run of the same fit on the same
-        # data: CSI the RCAL run (SPEC section 8: "CSI reuses that score function"), linear
-        # RCAL the Classif run it starts from. Same learner, settings, seed and data: the
-        # same fit; the seconds count it
-        step1 = [fitted[j].get(_builds_on(c) or "", (None, 0.0)) for j, c in enumerate(cfgs)]
-        outs = fit_problems(cfgs, problems, [evaluator] * len(grid), [s for s, _ in step1])
-        for j, (h_e, cfg, (result, m)) in enumerate(zip(grid, cfgs, outs, strict=True)):
-            seconds = m["seconds"] + step1[j][1]  # a chain of reuses adds up
-            fitted[j][_fit_key(cfg)] = (result, seconds)
+        outs = fit_line(cfgs, list(range(len(grid))))
+        for h_e, (_, m, seconds) in zip(grid, outs, strict=True):
             found[(h_e, name)] = {
                 "figure": unit.figure,
                 "setting": fig.setting,
@@ -297,7 +313,17 @@ def _fit_key(cfg: Any, algo: str | None = None) -> str:
     CSI's step 2 only and are left out); ``algo`` replaces ``cfg.algo``."""
     fields = {k: v for k, v in dataclasses.asdict(cfg).items() if not k.startswith("csi_")}
     fields["algo"] = algo or cfg.algo
+    if fields["algo"] == "classif":  # RCAL's terms are not Classif's: one Classif fit serves all
+        for name in ("lam", "constraint"):
+            fields.pop(name, None)
     return json.dumps(fields, sort_keys=True, default=str)
+
+
+def _base_config(cfg: Any) -> Any:
+    """The config of the fit ``cfg``'s learner builds on (:func:`_builds_on`)."""
+    if cfg.algo == "csi":
+        return dataclasses.replace(cfg, algo=cfg.csi_score)
+    return dataclasses.replace(cfg, algo="classif", constraint=[])
 
 
 def _builds_on(cfg: Any) -> str | None:
