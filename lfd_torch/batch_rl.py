@@ -17,12 +17,19 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from lfd_torch.data import Transitions
 from lfd_torch.features import StateActionFeatures
-from lfd_torch.mdp import TabularMDP, resolve_method
+from lfd_torch.mdp import (
+    TabularMDP,
+    chain_csr,
+    csr_matches_index_add,
+    csr_matvec,
+    resolve_method,
+)
 
 nn_one_hot = torch.nn.functional.one_hot
 
@@ -388,22 +395,28 @@ def exact_feature_values(
     return v
 
 
-def _adjoint_occupancy(mdp: TabularMDP, pi: Tensor, tol: float = 1e-13) -> Tensor:
+def _adjoint_occupancy(
+    mdp: TabularMDP, pi: Tensor, tol: float = 1e-13, *, fast: bool = True
+) -> Tensor:
     """``y = (I - gamma P_pi)^{-T} rho`` (rho uniform): the discounted state occupancy, ``[S]``.
 
     The fixed point ``y <- rho + gamma P_pi^T y`` contracts by gamma in the L1 norm (``P_pi``
     is stochastic, y >= 0); it stops when the a-posteriori bound ``gamma / (1 - gamma)`` times
-    the step is below ``tol`` times ``||y||_1 = 1 / (1 - gamma)``.
+    the step is below ``tol`` times ``||y||_1 = 1 / (1 - gamma)``. On CPU (``fast``, where
+    :func:`~lfd_torch.mdp.csr_matches_index_add`) the loop runs over a scipy CSR matrix and
+    gives the torch loop's result bit for bit (:func:`_adjoint_occupancy_csr`).
     """
     from lfd_torch.mdp import _policy_table
 
     s, g = mdp.n_states, float(mdp.gamma)
     index, weight = _policy_table(mdp, pi)  # P_pi as [S, K] successors and weights
+    # gamma / (1 - gamma) * step <= tol / (1 - gamma)
+    bound = tol / max(g, 1e-300)
+    if fast and index.device.type == "cpu" and csr_matches_index_add():
+        return _adjoint_occupancy_csr(index, weight, g, bound)
     flat_index = index.reshape(-1)
     rho = torch.full((s,), 1.0 / s, dtype=torch.float64, device=weight.device)
     y = rho.clone()
-    # gamma / (1 - gamma) * step <= tol / (1 - gamma)
-    bound = tol / max(g, 1e-300)
     for _ in range(100_000):
         pushed = torch.zeros_like(y).index_add_(0, flat_index, (weight * y[:, None]).reshape(-1))
         y_new = rho + g * pushed
@@ -411,6 +424,31 @@ def _adjoint_occupancy(mdp: TabularMDP, pi: Tensor, tol: float = 1e-13) -> Tenso
         y = y_new
         if step <= bound:
             return y
+    raise RuntimeError("the adjoint fixed point did not converge (is gamma < 1?)")
+
+
+def _adjoint_occupancy_csr(index: Tensor, weight: Tensor, g: float, bound: float) -> Tensor:
+    """:func:`_adjoint_occupancy`'s loop with a scipy CSR ``P_pi^T`` on CPU: the same iterates
+    bit for bit (the product sums in ``index_add_``'s order, :func:`chain_csr`; the other
+    operations are single IEEE operations) at a fifth of the cost on a d=3 Garnet.
+
+    The step is summed by numpy; where it is within a relative 1e-8 of the bound (the two sums
+    of non-negative terms differ by far less), torch's sum decides, so the loop stops at the
+    same sweep as the torch one.
+    """
+    s = index.shape[0]
+    pt = csr_matvec(chain_csr(index, weight, transpose=True))
+    rho = np.full(s, 1.0 / s)
+    y = rho.copy()
+    for _ in range(100_000):
+        y_new = rho + g * pt(y)
+        diff = np.abs(y_new - y)
+        step = float(diff.sum())
+        if abs(step - bound) <= 1e-8 * bound:
+            step = float(torch.from_numpy(diff).sum())
+        y = y_new
+        if step <= bound:
+            return torch.from_numpy(y)
     raise RuntimeError("the adjoint fixed point did not converge (is gamma < 1?)")
 
 

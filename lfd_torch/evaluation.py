@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lfd_torch.mdp import TabularMDP, policy_evaluation, solve
+from lfd_torch.mdp import TabularMDP, fast_method, policy_evaluation, solve
 from lfd_torch.setpolicy import greedy_policy
 
 __all__ = [
@@ -46,7 +46,8 @@ def greedy_policy_of_reward(mdp: TabularMDP, reward: Tensor) -> Tensor:
     """Uniform policy over the greedy set of ``Q*_reward`` (exact, with the true dynamics)."""
     if not torch.isfinite(reward).all():
         raise ValueError("reward contains NaN or inf; a learned reward must be finite")
-    return greedy_policy(solve(mdp, reward.to(torch.float64)).q)
+    # only the greedy sets of Q* matter: the fastest exact evaluation (see fast_method)
+    return greedy_policy(solve(mdp, reward.to(torch.float64), method=fast_method(mdp)).q)
 
 
 def normalized_error_of_reward(

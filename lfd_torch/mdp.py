@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Literal, NamedTuple
+from functools import lru_cache
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 import torch
@@ -40,9 +41,13 @@ __all__ = [
     "q_star",
     "greedy_tolerance",
     "greedy_set",
+    "fast_method",
+    "chain_csr",
+    "csr_matches_index_add",
+    "csr_matvec",
 ]
 
-EvalMethod = Literal["auto", "dense", "gmres", "richardson"]
+EvalMethod = Literal["auto", "dense", "gmres", "richardson", "csr"]
 
 # Below this many states a dense LU solve of (I - gamma P_pi) V = R_pi is cheapest and exact.
 _DENSE_MAX_STATES = 256
@@ -435,8 +440,13 @@ def policy_evaluation(
     ``method``: ``dense`` (LU solve of the ``S x S`` system; small S only), ``gmres`` (batched
     Krylov solve over the sparse table, residual below ``tol``), ``richardson`` (the fixed point
     iteration ``V <- R_pi + gamma P_pi V``, stopped with the a-posteriori bound
-    ``gamma/(1-gamma) ||V_k - V_{k-1}|| <= tol``), or ``auto`` (dense up to 256 states; above,
-    Richardson for gamma <= 0.95, else GMRES).
+    ``gamma/(1-gamma) ||V_k - V_{k-1}|| <= tol``), ``csr`` (the same iteration and stopping rule
+    with a scipy CSR matrix on CPU, about 2.5 times faster on a d=3 Garnet; it rounds
+    differently, so its values agree with ``richardson``'s to ``tol``, not bit for bit; torch's
+    ``richardson`` on other devices), or ``auto`` (dense up to 256 states; above, Richardson for
+    gamma <= 0.95, else GMRES). ``auto`` never picks ``csr``: it returns the values every stored
+    result was computed with, bit for bit. The exact solves whose Q only matters through its
+    greedy sets pick it (:func:`fast_method`).
     """
     r = mdp.reward_or(reward).to(torch.float64)
     policy = policy.to(torch.float64)
@@ -465,8 +475,10 @@ def policy_evaluation(
             return v.reshape(out_shape)
         # GMRES stagnated (not seen on Garnets): finish with the contraction, which always converges
         method = "richardson"
-    if method != "richardson":
-        raise ValueError(f"unknown method {method!r}; use auto, dense, gmres or richardson")
+    if method == "csr" and b.device.type == "cpu":
+        return _csr_richardson(index, weight, b, gamma, v, tol).reshape(out_shape)
+    if method not in ("richardson", "csr"):
+        raise ValueError(f"unknown method {method!r}; use auto, dense, gmres, richardson or csr")
     g = gamma.max().item()
     bound = tol * (1 - g) / max(g, 1e-300)
     # the a-posteriori bound needs two consecutive iterates: test it every CHECK_EVERY sweeps
@@ -478,6 +490,100 @@ def policy_evaluation(
             break
         v = v_new
     return v.reshape(out_shape)
+
+
+def fast_method(mdp: TabularMDP) -> EvalMethod:
+    """The evaluation method of the exact solves that only need Q* to the SPEC tolerance (its
+    greedy sets): ``csr`` where ``auto`` would pick ``richardson`` on CPU, else ``auto``."""
+    if mdp.device.type == "cpu" and resolve_method(mdp) == "richardson":
+        return "csr"
+    return "auto"
+
+
+def chain_csr(index: Tensor, weight: Tensor, *, transpose: bool = False) -> Any:
+    """The chain ``P_pi`` of a successor table ``(index, weight)`` ``[S, K]`` (CPU) as a scipy CSR
+    matrix, duplicate successors kept as separate entries.
+
+    ``transpose=True`` gives ``P_pi^T`` with every row's entries in the order of the flattened
+    table (a stable sort), so that ``P_pi^T @ y`` adds ``weight[s, k] * y[s]`` into row
+    ``index[s, k]`` in exactly the order of ``zeros.index_add_(0, index.flatten(), (weight *
+    y[:, None]).flatten())``: the same floating-point sums (checked by
+    :func:`csr_matches_index_add`). scipy comes with scikit-learn; it is imported on first use.
+    """
+    import scipy.sparse as sp  # type: ignore[import-untyped]
+
+    s, k = index.shape
+    idx = index.detach().cpu().numpy().reshape(-1)
+    w = weight.detach().cpu().numpy().astype(np.float64, copy=False).reshape(-1)
+    if not transpose:
+        indptr = np.arange(0, s * k + 1, k, dtype=np.int64)
+        return sp.csr_matrix((w, idx, indptr), shape=(s, s))
+    order = np.argsort(idx, kind="stable")
+    indptr = np.zeros(s + 1, dtype=np.int64)
+    np.cumsum(np.bincount(idx, minlength=s), out=indptr[1:])
+    return sp.csr_matrix((w[order], order // k, indptr), shape=(s, s))
+
+
+def csr_matvec(m: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """``x -> m @ x`` for float64 vectors, calling scipy's compiled kernel directly where this
+    scipy has it (``m @ x`` spends two thirds of a 5,000-entry product in its dispatch); the
+    same kernel, hence the same sums, as ``m @ x``."""
+    try:
+        from scipy.sparse._sparsetools import (  # type: ignore[import-untyped]
+            csr_matvec as kernel,
+        )
+    except ImportError:  # pragma: no cover - a scipy without the private module
+        return lambda x: m @ x
+    n_row, n_col = m.shape
+    indptr, indices, data = m.indptr, m.indices, m.data
+
+    def matvec(x: np.ndarray) -> np.ndarray:
+        out = np.zeros(n_row)
+        kernel(n_row, n_col, indptr, indices, data, x, out)
+        return out
+
+    return matvec
+
+
+@lru_cache(maxsize=1)
+def csr_matches_index_add() -> bool:
+    """Whether scipy's CSR product sums like torch's ``index_add_`` on this machine (sequential,
+    unfused): checked once on a random chain with duplicate successors. Where it does not, the
+    callers keep their torch loops."""
+    gen = torch.Generator().manual_seed(0)
+    s, k = 97, 9
+    index = torch.randint(0, s, (s, k), generator=gen)
+    index[:, 1] = index[:, 0]  # duplicates, as a Garnet's padding slots make
+    weight = torch.rand(s, k, generator=gen, dtype=torch.float64)
+    y = torch.rand(s, generator=gen, dtype=torch.float64) * 10.0 ** torch.randint(-6, 3, (s,))
+    want = torch.zeros(s, dtype=torch.float64).index_add_(
+        0, index.reshape(-1), (weight * y[:, None]).reshape(-1)
+    )
+    pt = chain_csr(index, weight, transpose=True)
+    got, via = pt @ y.numpy(), csr_matvec(pt)(y.numpy())
+    return bool(np.array_equal(want.numpy(), got) and np.array_equal(want.numpy(), via))
+
+
+def _csr_richardson(
+    index: Tensor, weight: Tensor, b: Tensor, gamma: Tensor, v: Tensor, tol: float
+) -> Tensor:
+    """``richardson`` (same sweeps, same stopping rule) with one block-diagonal CSR matrix for
+    the ``n`` chains ``[n, S, K]``: a sparse product and two vector operations a sweep."""
+    n, s, k = index.shape
+    offset = (torch.arange(n, device=index.device) * s).reshape(n, 1, 1)
+    p = csr_matvec(chain_csr((index + offset).reshape(n * s, k), weight.reshape(n * s, k)))
+    bb = b.detach().cpu().numpy().reshape(-1)
+    gv = np.repeat(gamma.detach().cpu().numpy().reshape(-1), s)
+    x = v.detach().cpu().numpy().reshape(-1).copy()
+    g = float(gamma.max())
+    bound = tol * (1 - g) / max(g, 1e-300)
+    for it in range(1, 100_001):
+        x_new = bb + gv * p(x)
+        if it % _CHECK_EVERY == 0 and float(np.abs(x_new - x).max()) <= bound:
+            x = x_new
+            break
+        x = x_new
+    return torch.from_numpy(x).to(b.device).reshape(n, s)
 
 
 def q_pi(

@@ -31,7 +31,7 @@ from lfd_torch.batch_rl import (
 )
 from lfd_torch.data import Transitions
 from lfd_torch.features import StateActionFeatures
-from lfd_torch.mdp import TabularMDP, solve
+from lfd_torch.mdp import TabularMDP, fast_method, resolve_method, solve
 from lfd_torch.setpolicy import greedy_policy
 
 __all__ = ["RewardLike", "Solver", "ExactSolver", "LSPISolver", "mean_feature_expectation"]
@@ -105,15 +105,26 @@ class ExactSolver:
         self.xi_table = xi_table.to(device=mdp.device, dtype=torch.float64)
         self.n_states, self.n_actions = mdp.n_states, mdp.n_actions
         self.calls = 0
-        # the dense kernel, built once, serves every exact evaluation of the run
-        self._dense = mdp.dense_transitions() if mdp.n_states <= 4096 else None
         self._last_actions: Tensor | None = None
+        # Q* matters through its greedy sets only: the solves evaluate policies by the fastest
+        # exact method (csr on CPU where auto would iterate), not auto's bit-exact one
+        self._method = fast_method(mdp)
+        # the dense kernel serves the dense feature expectations (up to 4096 states, where they
+        # do not iterate): built on their first call, once for the run
+        self._dense_kernel: Tensor | None = None
+
+    @property
+    def _dense(self) -> Tensor | None:
+        dense_mu = self.n_states <= 4096 and resolve_method(self.mdp) != "richardson"
+        if self._dense_kernel is None and dense_mu:
+            self._dense_kernel = self.mdp.dense_transitions()
+        return self._dense_kernel
 
     def q(self, reward: RewardLike) -> Tensor:
         table = _reward_table(reward, self.n_states, self.n_actions, self.mdp.device)
         # policy iteration from the last solution: the same Q* (it does not depend on the
         # start), in fewer iterations when the rewards of successive calls are close
-        sol = solve(self.mdp, table, init=self._last_actions)
+        sol = solve(self.mdp, table, init=self._last_actions, method=self._method)
         self._last_actions = sol.policy.argmax(-1)
         return sol.q
 
