@@ -18,6 +18,7 @@ from lfd_torch.scores import LinearScore
 from lfd_torch.trainers import ClassifTrainer, RCALTrainer, SCIRLTrainer
 from lfd_torch.trainers.base import Trainer
 from lfd_torch.trainers.batched import _Program, batchable, fit_many
+from lfd_torch.trainers.constraints import L2Reward, StateOnlyReward
 
 GARNET = make_garnet(2, gamma=0.9, seed=3)
 
@@ -39,6 +40,13 @@ def _make(algo: str, features, steps: int = 40, lam: float = 0.1):
         return ClassifTrainer(score=LinearScore(features, GARNET.n_actions), steps=steps)
     if algo == "rcal":
         return RCALTrainer(score=LinearScore(features, GARNET.n_actions), steps=steps, lam=lam)
+    if algo == "rcal-priors":  # RCAL with the state-only and L2 priors on top of its L1
+        return RCALTrainer(
+            score=LinearScore(features, GARNET.n_actions),
+            steps=steps,
+            lam=lam,
+            extra_constraints=[(StateOnlyReward(), 10.0), (L2Reward(), 0.5)],
+        )
     return SCIRLTrainer(features=features, steps=steps)
 
 
@@ -47,7 +55,7 @@ def batches():
     return _batches()
 
 
-@pytest.mark.parametrize("algo", ["classif", "rcal", "scirl"])
+@pytest.mark.parametrize("algo", ["classif", "rcal", "rcal-priors", "scirl"])
 @pytest.mark.parametrize("known", [True, False])
 def test_fit_many_equals_fit_one_by_one(algo: str, known: bool, batches) -> None:
     features = TabularFeatures(GARNET.n_states)
@@ -56,7 +64,7 @@ def test_fit_many_equals_fit_one_by_one(algo: str, known: bool, batches) -> None
     # |r| has a kink: a rounding difference there (the batched sums run in another order) turns
     # a subgradient 0 into +-1 and the normalised steps part ways, so its iterates are compared
     # over the first steps (docs/benchmarks.md says how far its records moved)
-    steps = 6 if (algo, known) == ("rcal", False) else 40
+    steps = 6 if (algo.startswith("rcal") and not known) else 40
     alone = [_make(algo, features, steps).fit(b, mdp=mdp) for b in batches]
     trainers = [_make(algo, features, steps) for _ in batches]
     assert all(batchable(t) for t in trainers)
@@ -87,7 +95,7 @@ def test_fit_many_with_an_rbf_basis_equals_fit(batches) -> None:
 def test_the_written_out_subgradients_are_autograds(batches) -> None:
     """At random parameters and at theta = 0 (ties in every max), with and without the model."""
     features = TabularFeatures(GARNET.n_states)
-    for algo in ("classif", "rcal", "scirl"):
+    for algo in ("classif", "rcal", "rcal-priors", "scirl"):
         for mdp in (GARNET.mdp, None):
             trainers = [_make(algo, features) for _ in batches]
             runs = [t._begin(b, mdp, None) for t, b in zip(trainers, batches, strict=True)]

@@ -15,9 +15,11 @@ norm, the same best-iterate rule. ``tests/test_batched.py`` checks it against :m
 What runs batched: :class:`~lfd_torch.trainers.classif.ClassifTrainer` and
 :class:`~lfd_torch.trainers.rcal.RCALTrainer` with a :class:`~lfd_torch.scores.LinearScore`,
 and :class:`~lfd_torch.trainers.scirl.SCIRLTrainer` (LSTD-mu), on tabular problems, with the
-normalised subgradient, full batch, no patience, no logger, and no constraint other than RCAL's
-constant-weight L1 sparsity. Any other trainer (a user's subclass included) is fitted by its own
-:meth:`fit`, so :func:`fit_many` is always correct and fast where it can be.
+normalised subgradient, full batch, no patience, no logger, and constraints among RCAL's L1
+sparsity, :class:`~lfd_torch.trainers.constraints.L2Reward` and
+:class:`~lfd_torch.trainers.constraints.StateOnlyReward`, with constant weights. Any other
+trainer (a user's subclass included) is fitted by its own :meth:`fit`, so :func:`fit_many` is
+always correct and fast where it can be.
 """
 
 from __future__ import annotations
@@ -36,13 +38,16 @@ from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.scores import LinearScore
 from lfd_torch.trainers.base import FitResult, Trainer, _Run, default_lr
 from lfd_torch.trainers.classif import ClassifTrainer
-from lfd_torch.trainers.constraints import L1Sparsity
+from lfd_torch.trainers.constraints import L1Sparsity, L2Reward, StateOnlyReward
 from lfd_torch.trainers.rcal import RCALTrainer
 from lfd_torch.trainers.scirl import SCIRLScore, SCIRLTrainer
 
 __all__ = ["fit_many", "batchable"]
 
 Evaluate = Callable[[Tensor], dict[str, float]]
+
+# the reward priors the program computes (constant weights), by their constraint class
+_PRIOR_KINDS = {L1Sparsity: "l1", L2Reward: "l2", StateOnlyReward: "state_only"}
 
 
 def batchable(trainer: Trainer) -> bool:
@@ -56,7 +61,7 @@ def batchable(trainer: Trainer) -> bool:
     if type(trainer) is SCIRLTrainer and trainer.mu_kind != "lstd":
         return False
     for constraint, weight in trainer.constraints:
-        if type(constraint) is not L1Sparsity or callable(weight):
+        if type(constraint) not in _PRIOR_KINDS or callable(weight):
             return False
     return trainer.device.type == "cpu" or trainer.device.type == "cuda"
 
@@ -141,7 +146,10 @@ def _group_key(trainer: Trainer, run: _Run) -> tuple[Any, ...]:
     """Fits that can share a program: same class, loop settings, problem sizes, model and
     (for linear scores) basis object."""
     batch = run.batch
-    weights = tuple(float(w) for _, w in trainer.constraints)  # type: ignore[arg-type]
+    weights = tuple(
+        (type(c).__name__, float(w))  # type: ignore[arg-type]
+        for c, w in trainer.constraints
+    )
     basis = None
     if isinstance(run.score, LinearScore):
         basis = (type(run.score.features), run.score.features.dim)
@@ -155,7 +163,7 @@ def _group_key(trainer: Trainer, run: _Run) -> tuple[Any, ...]:
         batch.n_states,
         batch.n_actions,
         float(batch.gamma),
-        _model_key(run.mdp) if any(weights) else None,
+        _model_key(run.mdp) if any(w for _, w in weights) else None,
         basis,
     )
 
@@ -191,7 +199,13 @@ class _Program:
         self.gamma = run0.batch.gamma
         self.device = first.device
         self.margin = first.margin
-        self.weight = sum(float(w) for _, w in first.constraints)  # type: ignore[arg-type]
+        # the reward priors on J*Q: (kind, weight) with kind l1, l2 or state_only
+        self.priors = [
+            (_PRIOR_KINDS[type(c)], float(w))  # type: ignore[arg-type]
+            for c, w in first.constraints
+            if float(w) != 0  # type: ignore[arg-type]
+        ]
+        self.weight = bool(self.priors)
         self.mdp = run0.mdp
         self.steps = first.gradient_steps()
         self.scale = default_lr("subgradient") if first.lr is None else first.lr
@@ -248,6 +262,19 @@ class _Program:
             if t.terminated is not None:
                 self.terminal[i, :m] = t.terminated
             self.row_weight[i, :m] = 1.0 / m
+        if any(kind == "state_only" for kind, _ in self.priors):
+            # the state of each row, padding rows in a group of their own (index S)
+            self.row_state = torch.full((p, width), self.n_states, dtype=torch.long)
+            for i, t in enumerate(rows):
+                self.row_state[i, : len(t)] = t.states.long()
+            self.row_state = self.row_state.to(self.device)
+            ones = (self.row_weight > 0).to(torch.float64)
+            self.group_size = (
+                torch.zeros(p, self.n_states + 1, dtype=torch.float64)
+                .to(self.device)
+                .scatter_add_(1, self.row_state, ones)
+                .clamp_min(1.0)
+            )
 
     def _table(self, theta: Tensor) -> Tensor:
         return theta if self.tabular else self.psi @ theta  # [P, S, A]
@@ -258,17 +285,39 @@ class _Program:
         lifted = (q.unsqueeze(-2) + self.margins).amax(-1)
         total = ((lifted - q) * self.counts).sum((-2, -1))
         if self.weight:
-            total = total + self.weight * self._l1(q)
+            r = j_star(self.mdp, q) if self.mdp is not None else self._sampled_residual(q)
+            for kind, weight in self.priors:
+                total = total + weight * self._prior(kind, r)
         return total
 
-    def _l1(self, q: Tensor) -> Tensor:
-        if self.mdp is not None:
-            return j_star(self.mdp, q).abs().mean((-2, -1))
+    def _sampled_residual(self, q: Tensor) -> Tensor:
         p = q.shape[0]
         q_sa = q.reshape(p, -1).gather(1, self.sa)
         v_next = q.amax(-1).gather(1, self.next)
         v_next = torch.where(self.terminal, torch.zeros_like(v_next), v_next)
-        return ((q_sa - self.gamma * v_next).abs() * self.row_weight).sum(-1)
+        return q_sa - self.gamma * v_next
+
+    def _prior(self, kind: str, r: Tensor) -> Tensor:
+        """A prior's penalty ``[P]`` on the implied reward, as its constraint class computes
+        it (through autograd: the reference of :meth:`_prior_step`)."""
+        if kind == "l1":
+            return self._mean(r.abs())
+        if kind == "l2":
+            return self._mean(r.pow(2))
+        if self.mdp is not None:  # state_only, exact
+            return self._mean((r - r.mean(-1, keepdim=True)).abs())
+        return self._mean((r - self._group_mean(r)).abs())
+
+    def _mean(self, x: Tensor) -> Tensor:
+        """The mean over (s, a) (exact) or over each problem's rows of D_R (sampled)."""
+        if self.mdp is not None:
+            return x.mean((-2, -1))
+        return (x * self.row_weight).sum(-1)
+
+    def _group_mean(self, r: Tensor) -> Tensor:
+        """Each row's mean of ``r`` over the rows of D_R that share its state."""
+        sums = torch.zeros_like(self.group_size).scatter_add(1, self.row_state, r)
+        return (sums / self.group_size).gather(1, self.row_state)
 
     def _linear_step(self, theta: Tensor) -> tuple[Tensor, Tensor]:
         """The objective ``[P]`` and its subgradient, written out (autograd's, to rounding:
@@ -281,40 +330,64 @@ class _Program:
         ties = _tie_split(lifted_all, lifted)
         grad_q = (self.counts.unsqueeze(-1) * ties).sum(-2) - self.counts
         if self.weight:
-            pen, grad_pen = self._l1_step(q)
-            total = total + self.weight * pen
-            grad_q = grad_q + self.weight * grad_pen
+            pen, grad_pen = self._priors_step(q)
+            total = total + pen
+            grad_q = grad_q + grad_pen
         if self.tabular:
             return total, grad_q
         return total, self.psi.transpose(0, 1) @ grad_q
 
-    def _l1_step(self, q: Tensor) -> tuple[Tensor, Tensor]:
-        """``mean |J*Q|`` (exact, with the model) or its sampled proxy over D_R, and the
-        subgradient in ``Q``."""
+    def _priors_step(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """The weighted priors ``[P]`` on ``J*Q`` (exact, with the model, or sampled on D_R) and
+        their subgradient in ``Q``: each prior's slope in the reward, summed, sent back once
+        through ``r = Q - gamma P max Q``."""
         p, s, a = q.shape
         v = q.amax(-1)  # [P, S]
         v_ties = _tie_split(q, v)
         if self.mdp is not None:
             expect = (v[:, self.next_flat].reshape(p, s, a, -1) * self.probs).sum(-1)
             r = q - self.model_gamma * expect
-            pen = r.abs().mean((-2, -1))
-            g_r = torch.sign(r) / (s * a)
+        else:
+            q_flat = q.reshape(p, -1)
+            v_next = v.gather(1, self.next)
+            v_next = torch.where(self.terminal, torch.zeros_like(v_next), v_next)
+            r = q_flat.gather(1, self.sa) - self.gamma * v_next
+        total = torch.zeros(p, dtype=q.dtype, device=q.device)
+        g_r = torch.zeros_like(r)
+        for kind, weight in self.priors:
+            pen, g = self._prior_step(kind, r)
+            total = total + weight * pen
+            g_r = g_r + weight * g
+        if self.mdp is not None:
             # back through the expectation: every (s, a, b) sends g_r(s, a) probs to next
             sent = (g_r.unsqueeze(-1) * self.probs).reshape(p, -1)
             g_v = torch.zeros(p, s, dtype=q.dtype, device=q.device).index_add_(
                 1, self.next_flat, sent
             )
-            return pen, g_r - self.model_gamma * g_v.unsqueeze(-1) * v_ties
-        q_flat = q.reshape(p, -1)
-        v_next = v.gather(1, self.next)
-        v_next = torch.where(self.terminal, torch.zeros_like(v_next), v_next)
-        r = q_flat.gather(1, self.sa) - self.gamma * v_next
-        pen = (r.abs() * self.row_weight).sum(-1)
-        g_r = torch.sign(r) * self.row_weight
+            return total, g_r - self.model_gamma * g_v.unsqueeze(-1) * v_ties
         g_q = torch.zeros_like(q_flat).scatter_add_(1, self.sa, g_r)
         g_next = torch.where(self.terminal, torch.zeros_like(g_r), g_r)
         g_v = torch.zeros_like(v).scatter_add_(1, self.next, g_next)
-        return pen, g_q.reshape(p, s, a) - self.gamma * g_v.unsqueeze(-1) * v_ties
+        return total, g_q.reshape(p, s, a) - self.gamma * g_v.unsqueeze(-1) * v_ties
+
+    def _prior_step(self, kind: str, r: Tensor) -> tuple[Tensor, Tensor]:
+        """A prior's penalty ``[P]`` and its slope in the reward ``r``."""
+        exact = self.mdp is not None
+        w = 1.0 / (r.shape[-1] * r.shape[-2]) if exact else self.row_weight
+        if kind == "l1":
+            return self._mean(r.abs()), torch.sign(r) * w
+        if kind == "l2":
+            return self._mean(r.pow(2)), 2.0 * r * w
+        # state_only: |D| with D = r - (the mean of r over the state's actions / rows)
+        if exact:
+            dev = r - r.mean(-1, keepdim=True)
+            sign = torch.sign(dev)
+            return self._mean(dev.abs()), (sign - sign.mean(-1, keepdim=True)) * w
+        dev = r - self._group_mean(r)
+        sign = torch.sign(dev) * self.row_weight
+        group = torch.zeros_like(self.group_size).scatter_add(1, self.row_state, sign)
+        back = (group / self.group_size).gather(1, self.row_state)
+        return self._mean(dev.abs()), sign - back
 
     # ------------------------------------------------------------------ SCIRL
     def _setup_scirl(self) -> None:
