@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from lfd_torch.features import StateFeatures, TabularFeatures, state_index
 from lfd_torch.setpolicy import greedy_policy
-from lfd_torch.trees import TensorTree, tree_state
+from lfd_torch.trees import TensorTree, predict_tree, tree_state
 
 __all__ = ["ScoreFunction", "LinearScore", "MLPScore", "BoostedScore", "greedy_policy_of_score"]
 
@@ -134,6 +134,9 @@ class BoostedScore(ScoreFunction):
     (:mod:`lfd_torch.trees`), so ``torch.load(path, weights_only=True)`` reads a saved one; a
     ``BoostedScore(features, n_actions)`` that loads it predicts exactly as the fitted one (with
     the pure-torch :class:`~lfd_torch.trees.TensorTree`; a fitted one keeps scikit-learn's).
+
+    :meth:`forward` evaluates each distinct integer state once, and reads the states of a table
+    handed over by :meth:`remember` from it while the ensemble is unchanged (same numbers).
     """
 
     def __init__(self, features: StateFeatures, n_actions: int) -> None:
@@ -143,6 +146,7 @@ class BoostedScore(ScoreFunction):
         self.trees: list[object] = []
         self.steps: list[float] = []
         self.n_used = 0
+        self._memo: tuple | None = None  # see remember()
 
     def design(self, states: Tensor) -> Tensor:
         """The trees' input for every action: ``[N * A, dim + A]`` (state input, one-hot a)."""
@@ -159,21 +163,69 @@ class BoostedScore(ScoreFunction):
         self.steps = self.steps[: self.n_used] + [float(step)]
         self.n_used = len(self.trees)
 
+    def remember(self, states: Tensor, table: Tensor) -> None:
+        """Keep ``table`` (``[len(states), A]``), what :meth:`forward` gives on the distinct
+        integer ``states`` with the ensemble as it is now: while the ensemble (its trees, steps
+        and ``n_used``) stays the same, :meth:`forward` reads those states' rows from it. The
+        trainer hands over the table of its points, summed tree by tree as :meth:`forward`
+        sums them (a row does not depend on the other rows: the same numbers)."""
+        states = states.detach().cpu().long()
+        lookup = torch.full((int(states.max()) + 1 if states.numel() else 0,), -1)
+        lookup[states] = torch.arange(states.shape[0])
+        self._memo = (self._ensemble(), lookup, table.detach().cpu().to(torch.float64))
+
+    def _ensemble(self) -> tuple[int, tuple[object, ...], tuple[float, ...]]:
+        k = self.n_used
+        return k, tuple(self.trees[:k]), tuple(self.steps[:k])
+
+    def _remembered(self) -> tuple[Tensor, Tensor] | None:
+        memo = getattr(self, "_memo", None)
+        if memo is None:
+            return None
+        (k, trees, steps), lookup, table = memo
+        now = self._ensemble()
+        same = (
+            k == now[0]
+            and steps == now[2]
+            and all(a is b for a, b in zip(trees, now[1], strict=True))
+        )
+        return (lookup, table) if same else None
+
     def forward(self, states: Tensor) -> Tensor:
         n = states.shape[0]
+        if not self.n_used:
+            return torch.zeros(n, self.n_actions, dtype=torch.float64, device=states.device)
+        if states.dim() != 1 or states.dtype.is_floating_point or states.dtype == torch.bool:
+            return self._predict(states.cpu()).to(states.device)
+        # integer states: each distinct state once (a row does not depend on the others), the
+        # remembered ones read from the table
+        uniq, inverse = torch.unique(states.cpu().long(), return_inverse=True)
+        rows = torch.empty(uniq.shape[0], self.n_actions, dtype=torch.float64)
+        todo = torch.ones(uniq.shape[0], dtype=torch.bool)
+        memo = self._remembered()
+        if memo is not None:
+            lookup, table = memo
+            inside = (uniq >= 0) & (uniq < lookup.shape[0])
+            where = torch.full_like(uniq, -1)
+            where[inside] = lookup[uniq[inside]]
+            todo = where < 0
+            rows[~todo] = table[where[~todo]]
+        if todo.any():
+            rows[todo] = self._predict(uniq[todo])
+        return rows[inverse].to(states.device)
+
+    def _predict(self, states: Tensor) -> Tensor:
+        """``sum_k eta_k h_k`` on CPU ``states``, ``[N, A]`` float64, tree by tree."""
+        n = states.shape[0]
         out = torch.zeros(n * self.n_actions, dtype=torch.float64)
-        if self.n_used:
-            # float32, the dtype scikit-learn trees cast their input to: checks skipped
-            x = self.design(states.cpu()).numpy().astype(np.float32)
-            for tree, step in zip(
-                self.trees[: self.n_used], self.steps[: self.n_used], strict=True
-            ):
-                if isinstance(tree, TensorTree):  # restored from a state dict: the same bits
-                    out += step * tree.predict(torch.from_numpy(x))
-                    continue
-                pred = tree.predict(x, check_input=False)  # type: ignore[attr-defined]
-                out += step * torch.as_tensor(pred)
-        return out.reshape(n, self.n_actions).to(states.device)
+        # float32, the dtype scikit-learn trees cast their input to: checks skipped
+        x = self.design(states).numpy().astype(np.float32)
+        for tree, step in zip(self.trees[: self.n_used], self.steps[: self.n_used], strict=True):
+            if isinstance(tree, TensorTree):  # restored from a state dict: the same bits
+                out += step * tree.predict(torch.from_numpy(x))
+                continue
+            out += step * torch.as_tensor(predict_tree(tree, x))
+        return out.reshape(n, self.n_actions)
 
     def table(self, n_states: int) -> Tensor:
         return self(torch.arange(n_states))
@@ -218,3 +270,4 @@ class BoostedScore(ScoreFunction):
                 )
             restored.append(t)
         self.trees, self.steps, self.n_used = restored, steps.tolist(), n_used
+        self._memo = None

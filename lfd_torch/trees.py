@@ -13,10 +13,16 @@ all at once, one level of the tree per step.
 
 The predictor does not repeat scikit-learn's input checks (e.g. its refusal of infinite inputs
 when ``check_input=True``); it checks the input's shape.
+
+:class:`RegressionTreeFitter` fits many ``DecisionTreeRegressor(max_depth=..., random_state=seed)``
+trees as ``fit(X, y, check_input=False)`` does, without its per-call costs (parameter validation,
+a new ``RandomState`` each fit): it calls scikit-learn's tree builder itself, after checking once
+per process that this gives scikit-learn's own trees (else it fits them the ordinary way).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping
 from typing import Any
 
@@ -24,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["TensorTree", "tree_state"]
+__all__ = ["TensorTree", "tree_state", "RegressionTreeFitter", "predict_tree"]
 
 _LEAF = -1  # scikit-learn's TREE_LEAF
 _NODE_ARRAYS = ("children_left", "children_right", "feature", "threshold", "missing_go_to_left")
@@ -279,3 +285,114 @@ def tree_state(tree: Any) -> dict[str, Any]:
     if not isinstance(tree, TensorTree):
         tree = TensorTree.from_sklearn(tree)
     return tree.state()
+
+
+def predict_tree(tree: Any, x: np.ndarray) -> np.ndarray:
+    """A fitted regression tree's predictions on float32 rows ``x``, ``[N]`` float64: what
+    ``tree.predict(x, check_input=False)`` returns (the leaves' values), without its checks."""
+    t = getattr(tree, "tree_", None)
+    if t is not None and getattr(tree, "n_outputs_", None) == 1 and not hasattr(tree, "classes_"):
+        return t.predict(x)[:, 0]
+    return tree.predict(x, check_input=False)
+
+
+class RegressionTreeFitter:
+    """``DecisionTreeRegressor(max_depth=max_depth, random_state=seed).fit(X, y,
+    check_input=False)``, the same tree, fitted many times cheaply.
+
+    ``fit`` runs what scikit-learn's ``fit`` runs once its checks are done (criterion, splitter,
+    depth-first builder, on one ``RandomState`` reseeded per tree, as ``random_state=seed``
+    seeds a new one) and returns a ``DecisionTreeRegressor`` with the attributes its ``fit``
+    sets. Whether that is scikit-learn's tree is checked once per process on a small problem
+    with ties (:func:`_builder_matches`); where it is not (another scikit-learn) or ``seed`` is
+    None, ``fit`` calls scikit-learn's ``fit`` with parameter validation skipped.
+
+    ``X`` must be what ``check_input=False`` asks: float32, C-contiguous, finite; ``y`` ``[N]``.
+    """
+
+    def __init__(self, max_depth: int | None, seed: int | None) -> None:
+        self.max_depth, self.seed = max_depth, seed
+        self.direct = seed is not None and _builder_matches()
+        self._rng = np.random.RandomState(seed) if self.direct else None
+        self._rows: tuple[np.ndarray, np.ndarray] | None = None  # (x, its Fortran copy)
+
+    def fit(self, x: np.ndarray, y: np.ndarray) -> Any:
+        from sklearn.tree import DecisionTreeRegressor
+
+        est = DecisionTreeRegressor(max_depth=self.max_depth, random_state=self.seed)
+        if not self.direct:
+            import sklearn
+
+            with sklearn.config_context(skip_parameter_validation=True):
+                return est.fit(x, y, check_input=False)
+        if self._rows is None or self._rows[0] is not x:
+            # the builder reads a feature's column at a time: Fortran order, as scikit-learn
+            # casts an input it must copy (the same values, the same tree)
+            self._rows = (x, np.asfortranarray(x))
+        return _build(est, self._rows[1], y, self._rng, self.seed)
+
+
+def _build(est: Any, x: np.ndarray, y: np.ndarray, rng: Any, seed: int | None) -> Any:
+    """scikit-learn's ``BaseDecisionTree._fit`` for a default regressor (squared error, best
+    splitter, depth-first, no pruning, no sample weight) after ``check_input=False``."""
+    from sklearn.tree._criterion import MSE
+    from sklearn.tree._splitter import BestSplitter
+    from sklearn.tree._tree import DepthFirstTreeBuilder, Tree
+
+    n_samples, n_features = x.shape
+    y2 = np.reshape(np.atleast_1d(y), (-1, 1))
+    if y2.dtype != np.float64 or not y2.flags.contiguous:
+        y2 = np.ascontiguousarray(y2, dtype=np.float64)
+    if len(y2) != n_samples:
+        raise ValueError(f"Number of labels={len(y2)} does not match number of samples={n_samples}")
+    rng.seed(seed)  # check_random_state(seed) is a new RandomState(seed): the same draws
+    max_depth = np.iinfo(np.int32).max if est.max_depth is None else est.max_depth
+    splitter = BestSplitter(MSE(1, n_samples), n_features, 1, 0.0, rng, None)
+    tree = Tree(n_features, np.array([1], dtype=np.intp), 1)
+    DepthFirstTreeBuilder(splitter, 2, 1, 0.0, max_depth, 0.0).build(tree, x, y2, None, None)
+    est.n_features_in_ = est.max_features_ = n_features
+    est.n_outputs_, est.tree_ = 1, tree
+    return est
+
+
+_TREE_ARRAYS = (
+    *_NODE_ARRAYS,
+    "value",
+    "impurity",
+    "n_node_samples",
+    "weighted_n_node_samples",
+)
+
+
+@functools.cache
+def _builder_matches() -> bool:
+    """Whether :func:`_build` gives scikit-learn's own ``fit`` (tree arrays, attributes) on a
+    small problem with tied features and targets, at two depths and two seeds."""
+    try:
+        from sklearn.tree import DecisionTreeRegressor
+
+        gen = np.random.default_rng(12345)
+        x = np.concatenate(
+            [gen.integers(0, 4, (120, 2)), np.eye(3)[gen.integers(0, 3, 120)]], axis=1
+        ).astype(np.float32)
+        y = np.round(gen.standard_normal(120), 1)
+        for depth, seed in ((3, 0), (None, 7)):
+            ref = DecisionTreeRegressor(max_depth=depth, random_state=seed)
+            ref.fit(x, y, check_input=False)
+            mine = _build(
+                DecisionTreeRegressor(max_depth=depth, random_state=seed),
+                x,
+                y,
+                np.random.RandomState(seed),
+                seed,
+            )
+            if sorted(vars(ref)) != sorted(vars(mine)):
+                return False
+            if any(
+                not np.array_equal(getattr(ref.tree_, k), getattr(mine.tree_, k))
+                for k in _TREE_ARRAYS
+            ):
+                return False
+        return True
+    except Exception:  # another scikit-learn: its internals differ, use its fit
+        return False

@@ -15,15 +15,22 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from sklearn.tree import DecisionTreeRegressor
 from torch import Tensor, nn
 
 from lfd_torch.features import StateFeatures
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import BoostedScore, ScoreFunction
-from lfd_torch.trainers.base import Batch, ConstraintWeight, FitResult, _improves
+from lfd_torch.trainers.base import (
+    Batch,
+    ConstraintWeight,
+    FitResult,
+    Trainer,
+    _improves,
+    constraint_weight,
+)
 from lfd_torch.trainers.classif import ClassifTrainer
 from lfd_torch.trainers.constraints import L1Sparsity, RewardConstraint
+from lfd_torch.trees import RegressionTreeFitter, predict_tree
 
 __all__ = ["RCALTrainer", "BoostedRCALTrainer"]
 
@@ -95,6 +102,130 @@ class _PointScore(ScoreFunction):
         return self.values[self.position[:n_states]]
 
 
+class _Criterion:
+    """Boosted RCAL's criterion at the point table ``q`` (``[P, A]``) and its gradient, by hand.
+
+    For the trainer's own criterion only (see :meth:`BoostedRCALTrainer._hand_gradient`):
+    Classif's large margin on D_CE plus ``w * L1Sparsity`` (exact ``mean |J*Q|`` with the model,
+    the sampled proxy over D_R without). The forward runs the torch operations of
+    :func:`~lfd_torch.losses.large_margin` and :func:`~lfd_torch.losses.implied_reward`, and the
+    gradient the operations autograd's backward of them runs, in the order it runs them (the
+    ``1/n`` of each mean, ``sgn`` for ``|.|``, the even split of ``amax``'s gradient among tied
+    maxima, index accumulation in row order, the contributions to ``q`` summed in the engine's
+    order): the same numbers, bit for bit, as ``torch.autograd.grad`` (``tests/test_boost_fast``
+    checks it), without building a graph each round.
+    """
+
+    def __init__(
+        self, position: Tensor, batch: Batch, mdp: TabularMDP | None, margin: float
+    ) -> None:
+        from lfd_torch.losses import margin_matrix
+
+        expert, d_r = batch.expert, batch.transitions
+        self.n_points, self.n_actions = int(position.max()) + 1, batch.n_actions
+        self.rows = position[expert.states]
+        self.act = expert.actions.long().unsqueeze(-1)
+        self.n_rows = self.rows.shape[0]
+        if self.n_rows == 0:
+            raise ValueError("the large-margin loss needs at least one expert sample")
+        self.l_mat = margin_matrix(expert.actions, batch.n_actions, margin).to(torch.float64)
+        self.flat_rows = self._flat(self.rows)
+        self.mdp = mdp
+        if mdp is not None:
+            self.table_rows = position[: mdp.n_states]
+            # all states are points, in order: q[table_rows] is q, and accumulating into zeros
+            # along it is adding 0.0 (which turns -0.0 into 0.0)
+            self.identity = torch.equal(self.table_rows, torch.arange(self.n_points))
+            self.next_states = mdp.next_states.reshape(-1)
+            self.probs = mdp.probs.to(torch.float64)
+            self.gamma_sa = mdp._gamma_sa(self.l_mat)
+        else:
+            self.rows_s = position[d_r.states]
+            self.rows_n = position[d_r.next_states]
+            self.flat_s, self.flat_n = self._flat(self.rows_s), self._flat(self.rows_n)
+            self.act_r = d_r.actions.unsqueeze(-1)
+            self.terminated = d_r.terminated
+            self.gamma = batch.gamma
+
+    def _flat(self, rows: Tensor) -> Tensor:
+        """The flat ``[P * A]`` index of each entry of ``q[rows]``, row by row."""
+        return (rows.unsqueeze(-1) * self.n_actions + torch.arange(self.n_actions)).reshape(-1)
+
+    def _accumulate(self, flat: Tensor, grad: Tensor, size: int) -> Tensor:
+        """``zeros.index_put_((rows,), grad, accumulate=True)``, autograd's backward of an index:
+        the same sums in the same order (one entry after the other), as a weighted bincount."""
+        return torch.bincount(flat, weights=grad.reshape(-1), minlength=size)
+
+    def __call__(self, q: Tensor, w: float) -> tuple[Tensor, Tensor | None, Tensor, Tensor]:
+        """``(data term, weighted L1 term or None when w == 0, total, gradient of total)``."""
+        one = torch.ones((), dtype=torch.float64)  # autograd.grad's grad_outputs
+        size = q.numel()
+        # -- data term: large_margin(q[rows], actions, margin)
+        scores = q[self.rows]
+        chosen = scores.gather(-1, self.act).squeeze(-1)
+        m = scores + self.l_mat
+        mx = m.amax(-1)
+        data = (mx - chosen).mean()
+        term: Tensor | None = None
+        constraint = torch.zeros((), dtype=torch.float64)
+        if w != 0:
+            if self.mdp is not None:
+                table = q if self.identity else q[self.table_rows]
+                v = table.amax(-1)
+                # j_star: table - gamma_sa * expect(v), expect = (v[..., ns] * probs).sum(-1)
+                vi = v.take(self.next_states).reshape(self.probs.shape)
+                r = table - self.gamma_sa * (vi * self.probs).sum(-1)
+            else:
+                s1 = q[self.rows_s]
+                q_sa = s1.gather(-1, self.act_r).squeeze(-1)
+                s2 = q[self.rows_n]
+                nv_max = s2.amax(-1)
+                nv = nv_max
+                if self.terminated is not None:
+                    nv = torch.where(self.terminated, torch.zeros_like(nv_max), nv_max)
+                r = q_sa - self.gamma * nv
+            term = w * r.abs().mean()
+            constraint = constraint + term
+        total = data + constraint
+
+        # -- the gradient of total (autograd's backward, by hand)
+        g_d = one.expand(self.n_rows) / self.n_rows  # mean
+        mask = m == mx.unsqueeze(-1)
+        g_scores = (g_d.unsqueeze(-1) / mask.sum(-1, keepdim=True)) * mask  # amax, ties split
+        g_scores = g_scores + torch.zeros_like(scores).scatter_add_(
+            -1, self.act, (-g_d).unsqueeze(-1)
+        )  # - chosen (gather)
+        grad_data = self._accumulate(self.flat_rows, g_scores, size).reshape(q.shape)
+        if term is None:
+            return data, term, total, grad_data
+        g_pen = one * w
+        g_r = (g_pen.expand(r.shape) / r.numel()) * r.sgn()  # mean of |r|
+        g_sub = -g_r
+        if self.mdp is not None:
+            g_e = g_sub * self.gamma_sa
+            g_vi = g_e.unsqueeze(-1).expand(self.probs.shape) * self.probs
+            g_v = self._accumulate(self.next_states, g_vi, v.numel())
+            mask_v = table == v.unsqueeze(-1)
+            g_table = g_r + (g_v.unsqueeze(-1) / mask_v.sum(-1, keepdim=True)) * mask_v
+            if self.identity:
+                grad_con = g_table + 0.0
+            else:
+                grad_con = torch.zeros_like(q).index_put_(
+                    (self.table_rows,), g_table, accumulate=True
+                )
+            return data, term, total, grad_data + grad_con
+        g_nv = g_sub * self.gamma
+        if self.terminated is not None:
+            g_nv = torch.where(self.terminated, torch.zeros((), dtype=g_nv.dtype), g_nv)
+        mask_n = s2 == nv_max.unsqueeze(-1)
+        g_s2 = (g_nv.unsqueeze(-1) / mask_n.sum(-1, keepdim=True)) * mask_n
+        g_s1 = torch.zeros_like(s1).scatter_add_(-1, self.act_r, g_r.unsqueeze(-1))
+        grad_n = self._accumulate(self.flat_n, g_s2, size).reshape(q.shape)
+        grad_s = self._accumulate(self.flat_s, g_s1, size).reshape(q.shape)
+        # the engine runs the later-built nodes first: s' rows, then s rows, then the data term
+        return data, term, total, (grad_n + grad_s) + grad_data
+
+
 class BoostedRCALTrainer(ClassifTrainer):
     """Boosted RCAL (the RCAL paper's nonparametric form; SPEC section 7).
 
@@ -108,7 +239,16 @@ class BoostedRCALTrainer(ClassifTrainer):
 
     Boosting is not a torch optimiser, so this trainer runs its functional loop in
     :meth:`build_score` and returns a fitted :class:`~lfd_torch.scores.BoostedScore`; it logs the
-    same tags as the base loop.
+    same tags as the base loop (when its logger is enabled).
+
+    Fast path, same numbers: for its own criterion (Classif's data term, ``L1Sparsity`` alone,
+    an unbatched model or none) the gradient is computed by hand (:class:`_Criterion`) instead
+    of by autograd; the trees are fitted by :class:`~lfd_torch.trees.RegressionTreeFitter`
+    (scikit-learn's builder without its per-call checks); each tree's predictions on the points
+    are kept, and the fitted score is given the table of its points. A subclass that overrides
+    ``data_loss`` or ``objective``, or any other constraint, takes the autograd path, as does
+    ``reference=True`` (autograd and scikit-learn's ``fit``: the reference the fast path is
+    tested against).
     """
 
     name = "rcal-boosted"
@@ -123,6 +263,7 @@ class BoostedRCALTrainer(ClassifTrainer):
         max_depth: int | None = 6,
         step_scale: float = 1.0,
         extra_constraints: Sequence[tuple[RewardConstraint, ConstraintWeight]] = (),
+        reference: bool = False,
         **kwargs: object,
     ) -> None:
         if lam < 0:
@@ -142,6 +283,7 @@ class BoostedRCALTrainer(ClassifTrainer):
         self.classif_steps = steps if classif_steps is None else classif_steps
         self.max_depth = max_depth
         self.step_scale = step_scale
+        self.reference = reference
 
     def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module:
         if batch.n_states is None or batch.expert.states.dtype.is_floating_point:
@@ -156,17 +298,59 @@ class BoostedRCALTrainer(ClassifTrainer):
         score = BoostedScore(self.features, batch.n_actions)
         # scikit-learn trees split on float32 inputs (they cast whatever they get): cast once
         # here and skip their per-call input checks (same trees, same predictions)
-        design = score.design(points).numpy().astype(np.float32)
+        design = np.ascontiguousarray(score.design(points).numpy().astype(np.float32))
         preds: list[Tensor] = []
-        self._boost(score, design, preds, position, batch, mdp, self.classif_steps, False, 0)
+        criterion = self._hand_gradient(position, batch, mdp)
+        self._boost(
+            score, design, preds, position, batch, mdp, self.classif_steps, False, 0, criterion
+        )
         if any(callable(w) or w != 0 for _, w in self.constraints):
             self._boost(
-                score, design, preds, position, batch, mdp, self.steps, True, self.classif_steps
+                score,
+                design,
+                preds,
+                position,
+                batch,
+                mdp,
+                self.steps,
+                True,
+                self.classif_steps,
+                criterion,
             )
+        if not self.reference:
+            # the table of the points, summed as BoostedScore.forward sums it (same bits)
+            score.remember(points, self._current(score, preds, (len(points), batch.n_actions)))
         return score
 
     def gradient_steps(self) -> int:
         return 0  # boosting happens in build_score: nothing is left for the torch loop
+
+    def _hand_gradient(
+        self, position: Tensor, batch: Batch, mdp: TabularMDP | None
+    ) -> _Criterion | None:
+        """The hand-written criterion when it is this trainer's criterion, else None."""
+        own = (
+            not self.reference
+            and type(self).data_loss is ClassifTrainer.data_loss
+            and type(self).objective is Trainer.objective
+            and len(self.constraints) == 1
+            and type(self.constraints[0][0]) is L1Sparsity
+            and (mdp is None or not mdp.batch_shape)
+            and position.device.type == "cpu"
+        )
+        return _Criterion(position, batch, mdp, self.margin) if own else None
+
+    def tree_fitter(self) -> RegressionTreeFitter:
+        """What fits each round's tree: ``fit(design, target) -> tree``, the tree predicting
+        with ``predict(x, check_input=False)``; scikit-learn's regressor by default."""
+        return RegressionTreeFitter(self.max_depth, self.seed)
+
+    @staticmethod
+    def _current(score: BoostedScore, preds: list[Tensor], shape: tuple[int, int]) -> Tensor:
+        out = torch.zeros(shape, dtype=torch.float64)
+        for step, p in zip(score.steps[: score.n_used], preds[: score.n_used], strict=True):
+            out += step * p
+        return out
 
     def _boost(
         self,
@@ -179,33 +363,41 @@ class BoostedRCALTrainer(ClassifTrainer):
         n_steps: int,
         constrained: bool,
         offset: int,
+        criterion: _Criterion | None = None,
     ) -> None:
         shape = (design.shape[0] // batch.n_actions, batch.n_actions)
-
-        def current() -> Tensor:
-            out = torch.zeros(shape, dtype=torch.float64)
-            for step, p in zip(score.steps[: score.n_used], preds[: score.n_used], strict=True):
-                out += step * p
-            return out
-
-        values = current()
+        fitter = None if self.reference else self.tree_fitter()
+        logging = self.logger.enabled
+        names = self.constraint_names()
+        values = self._current(score, preds, shape)
         best, best_n = math.inf, score.n_used
         for t in range(n_steps + 1):
-            q = values.clone().requires_grad_(True)
-            point_score = _PointScore(q, position)
-            if constrained:  # the base class's objective: data term + weighted constraints
-                total, data, constraint = self.objective(point_score, batch, mdp, offset + t)
-            else:  # the Classif warm start
-                total = data = self.data_loss(point_score, batch, mdp)
-                constraint = torch.zeros((), dtype=total.dtype)
-            if not torch.isfinite(total):
-                raise FloatingPointError(f"{self.name}: the criterion became {total.item()}")
-            if _improves(total.item(), best):
-                best, best_n = total.item(), score.n_used
-            if t % self.log_every == 0 or t == n_steps:
+            if criterion is not None:
+                # the hand-written gradient: the numbers autograd gives (see _Criterion)
+                w = constraint_weight(self.constraints[0][1], offset + t) if constrained else 0
+                data, term, total, grad = criterion(values, w)
+                if constrained:
+                    self.penalties = {} if term is None else {names[0]: term}
+                    constraint = torch.zeros((), dtype=total.dtype) if term is None else term
+                else:
+                    constraint = torch.zeros((), dtype=total.dtype)
+            else:
+                q = values.clone().requires_grad_(True)
+                point_score = _PointScore(q, position)
+                if constrained:  # the base class's objective: data term + weighted constraints
+                    total, data, constraint = self.objective(point_score, batch, mdp, offset + t)
+                else:  # the Classif warm start
+                    total = data = self.data_loss(point_score, batch, mdp)
+                    constraint = torch.zeros((), dtype=total.dtype)
+            value = total.item()
+            if not math.isfinite(value):
+                raise FloatingPointError(f"{self.name}: the criterion became {value}")
+            if _improves(value, best):
+                best, best_n = value, score.n_used
+            if logging and (t % self.log_every == 0 or t == n_steps):
                 self.logger.scalars(
                     {
-                        "loss/total": total.item(),
+                        "loss/total": value,
                         "loss/margin": data.item(),
                         "loss/constraint": constraint.item(),
                         **(self.penalty_scalars() if constrained else {}),
@@ -214,14 +406,21 @@ class BoostedRCALTrainer(ClassifTrainer):
                 )
             if t == n_steps:
                 break
-            (grad,) = torch.autograd.grad(total, q)
+            if criterion is None:
+                (grad,) = torch.autograd.grad(total, q)
             rms = grad.pow(2).mean().sqrt()
             if rms.item() == 0:
                 break
             target = (-grad / rms).reshape(-1).numpy()
-            tree = DecisionTreeRegressor(max_depth=self.max_depth, random_state=self.seed)
-            tree.fit(design, target, check_input=False)
-            pred = torch.as_tensor(tree.predict(design, check_input=False)).reshape(shape)
+            if fitter is None:  # the reference: scikit-learn's own fit and predict
+                from sklearn.tree import DecisionTreeRegressor
+
+                tree = DecisionTreeRegressor(max_depth=self.max_depth, random_state=self.seed)
+                tree.fit(design, target, check_input=False)
+                pred = torch.as_tensor(tree.predict(design, check_input=False)).reshape(shape)
+            else:
+                tree = fitter.fit(design, target)
+                pred = torch.as_tensor(predict_tree(tree, design)).reshape(shape)
             step = self.step_scale / (t + 1)
             del preds[score.n_used :]
             score.add(tree, step)
