@@ -13,7 +13,7 @@ with R_E and outweighs the learned part. This script measures that:
    basis and with the same RBFs normalised to sum to 1 in every state (``psi_j / sum_j psi_j``,
    still in [0, 1], a uniform ``w`` then gives a constant reward), 10 iterations.
 
-    python scripts/diagnose_mwal_rbf.py --records docs/figures/paper/results.jsonl.gz
+    python scripts/diagnose_mwal_rbf.py --records docs/figures/paper-v1/results.jsonl.gz
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Markdown tables of a sweep for the README: coverage, mean T, mean seconds and the claims.
 
 Reads ``OUT/results.jsonl`` (the records, any part of a sweep; ``OUT/results.jsonl.gz`` when
-that is what there is, as in ``docs/figures/paper``) and prints, per figure present:
+that is what there is, as in ``docs/figures/paper-v1``) and prints, per figure present:
 the Garnets and data sets the numbers rest on, mean T over every (Garnet, data set, H_E) of the
 grid, mean learner seconds per run, then the claims' verdicts as ``check_claims`` computes them.
 

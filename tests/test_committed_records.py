@@ -2,7 +2,7 @@
 
 One unit of figure 8 (no model: the sampled |J*Q|, CSI's regression head, LSPI and LSTD-mu on
 data, every path that episodic masking touches) is recomputed with ``run_unit`` and compared
-field by field with its records in ``docs/figures/paper/results.jsonl.gz`` (all but seconds).
+field by field with its records in ``docs/figures/paper-v1/results.jsonl.gz`` (all but seconds).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 from lfd_torch.experiments.aggregate import load_records
 from lfd_torch.experiments.runner import Unit, run_unit
 
-PAPER = Path(__file__).resolve().parents[1] / "docs" / "figures" / "paper"
+PAPER = Path(__file__).resolve().parents[1] / "docs" / "figures" / "paper-v1"
 
 
 def test_a_committed_unit_recomputes_exactly() -> None:

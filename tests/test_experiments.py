@@ -334,25 +334,46 @@ def test_a_sweep_logging_to_a_file_writes_plain_progress_lines(
     assert err.splitlines()[-1].startswith("units 2/2 (100.0%) | 2 this run in ")
 
 
-def test_the_paper_preset_keeps_the_hash_of_the_committed_paper_run() -> None:
+def test_the_paper_v1_preset_keeps_the_hash_of_the_committed_paper_run() -> None:
     """A change to ``Sweep`` that moved this hash would make the committed records unresumable."""
     from lfd_torch.experiments import PRESETS
 
-    meta = json.loads((Path(__file__).parents[1] / "docs/figures/paper/sweep.json").read_text())
-    paper = Sweep(**PRESETS["paper"])
+    meta = json.loads((Path(__file__).parents[1] / "docs/figures/paper-v1/sweep.json").read_text())
+    paper = Sweep(**PRESETS["paper-v1"])
     assert paper.to_json() == meta["sweep"]
     assert paper.config_hash() == meta["hash"]
     from lfd_torch.experiments.__main__ import build_parser, sweep_from_args
 
-    assert sweep_from_args(build_parser().parse_args(["--preset", "paper"])) == paper
-    flagged = sweep_from_args(build_parser().parse_args(["--preset", "paper", "--shared-data"]))
+    assert sweep_from_args(build_parser().parse_args(["--preset", "paper-v1"])) == paper
+    flagged = sweep_from_args(build_parser().parse_args(["--preset", "paper-v1", "--shared-data"]))
     assert flagged.shared_data and flagged.config_hash() != meta["hash"]
     deeper = sweep_from_args(
-        build_parser().parse_args(["--preset", "paper", "--boost-depth", "10"])
+        build_parser().parse_args(["--preset", "paper-v1", "--boost-depth", "10"])
     )
     assert deeper.boost_depth == 10 and deeper.config_hash() != meta["hash"]
-    with pytest.raises(ValueError, match="boost_depth must be >= 1"):
+    with pytest.raises(ValueError, match="boost_depth must be 'auto' or >= 1"):
         Sweep(boost_depth=0).validate()
+
+
+def test_the_paper_preset_is_the_corrected_protocol() -> None:
+    """Shared data sets, the depth rule (8 at d=2, 12 at d=3), the state-only CSI lines after
+    the paper's nine algorithms; its own hash."""
+    from lfd_torch.experiments import PRESETS
+    from lfd_torch.experiments.figures import ALGORITHMS, FIGURES, resolved_boost_depth
+    from lfd_torch.experiments.runner import Unit, unit_config
+
+    paper = Sweep(**PRESETS["paper"])
+    assert paper.shared_data and paper.boost_depth == "auto"
+    assert paper.algorithms[: len(ALGORITHMS)] == ALGORITHMS
+    assert paper.config_hash() != Sweep(**PRESETS["paper-v1"]).config_hash()
+    assert [resolved_boost_depth(paper, FIGURES[f]) for f in (6, 7)] == [12, 8]
+    assert unit_config(paper, Unit(6, 0, 0), "RCAL", 50).boost_depth == 12
+    from lfd_torch.experiments.__main__ import build_parser, sweep_from_args
+
+    args = build_parser().parse_args(["--preset", "paper-v1", "--boost-depth", "auto"])
+    assert sweep_from_args(args).boost_depth == "auto"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--boost-depth", "deep"])
 
 
 def test_shared_data_gives_the_figures_of_one_d_the_same_data_sets(tmp_path: Path) -> None:

@@ -47,8 +47,8 @@ def test_constraints_flag_adds_csi_lines_and_keeps_the_paper_hash() -> None:
     sweep = sweep_from_args(args)
     assert sweep.algorithms == ALGORITHMS + constrained_lines(("state-only", "l2:1"))
     assert constrained_lines(("state-only",)) == ("CSI+state-only", "CSI-linear+state-only")
-    plain = sweep_from_args(build_parser().parse_args(["--preset", "paper"]))
-    assert plain.config_hash() == Sweep().config_hash()  # the paper preset is untouched
+    plain = sweep_from_args(build_parser().parse_args(["--preset", "paper-v1"]))
+    assert plain.config_hash() == Sweep().config_hash()  # the first paper run's is untouched
 
 
 def test_a_bad_constraints_flag_is_one_line_and_exit_2(capsys, tmp_path) -> None:

@@ -86,11 +86,17 @@ def build_parser() -> argparse.ArgumentParser:
         "h_ne",
         "steps",
         "boost_steps",
-        "boost_depth",
         "solver_iterations",
         "seed",
     ):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
+    p.add_argument(
+        "--boost-depth",
+        type=_depth,
+        default=None,
+        help="max depth of boosted RCAL's trees, or auto: ceil(log2(S A / 2)), 8 at d=2 and 12 "
+        "at d=3 (paper preset: auto; paper-v1: 6)",
+    )
     p.add_argument("--gamma", type=float, default=None)
     p.add_argument(
         "--shared-data",
@@ -117,6 +123,15 @@ def build_parser() -> argparse.ArgumentParser:
         "(e.g. of a sweep still running or interrupted)",
     )
     return p
+
+
+def _depth(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer or auto, got {text!r}") from None
 
 
 def sweep_from_args(args: argparse.Namespace) -> Sweep:

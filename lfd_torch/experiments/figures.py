@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -146,8 +147,8 @@ class Sweep:
     # figure draws its own, as the committed paper run did)
     shared_data: bool = False
     # max depth of boosted RCAL's regression trees (RCAL and CSI's step 1); SPEC is silent, 6 is
-    # this project's choice and the committed paper run's (scripts/diagnose_boost_depth.py)
-    boost_depth: int = 6
+    # the first paper run's; "auto" is boost_depth_rule's (scripts/diagnose_boost_depth.py)
+    boost_depth: int | str = 6
 
     def to_json(self) -> dict[str, Any]:
         out = json.loads(json.dumps(dataclasses.asdict(self)))
@@ -170,8 +171,10 @@ class Sweep:
             algorithm_overrides(name, FIGURES[7])
         if min(self.n_garnets, self.n_datasets, self.l_e, self.l_ne, self.h_ne) < 1:
             raise ValueError("n_garnets, n_datasets, L_E, L_NE and H_NE must be >= 1")
-        if self.boost_depth < 1:
-            raise ValueError(f"boost_depth must be >= 1, got {self.boost_depth}")
+        if self.boost_depth != "auto" and (
+            not isinstance(self.boost_depth, int) or self.boost_depth < 1
+        ):
+            raise ValueError(f"boost_depth must be 'auto' or >= 1, got {self.boost_depth!r}")
         if not self.h_grid or min(self.h_grid) < 2:
             raise ValueError("every H_E must be >= 2 (LSTD-mu pairs consecutive expert steps)")
         return self
@@ -181,9 +184,32 @@ _LATER_FIELDS = ("shared_data", "boost_depth")
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(Sweep) if f.name in _LATER_FIELDS}
 
 
+def boost_depth_rule(n_states: int, n_actions: int) -> int:
+    """Boosted RCAL's tree depth under ``boost_depth="auto"``: enough leaves for one in two of
+    the ``S x A`` boosting points (all of them with the model; without it, at most that many),
+    ``ceil(log2(S A / 2))``: 8 at d = 2 (500 points), 12 at d = 3 (5,000). Validated on
+    Garnets 1000-1003 (docs/reproduction.md, "Boosted RCAL's tree depth")."""
+    return max(1, math.ceil(math.log2(n_states * n_actions / 2)))
+
+
+def resolved_boost_depth(sweep: Sweep, fig: FigureSpec, n_actions: int = 5) -> int:
+    """The depth a figure's boosted RCAL runs with: the sweep's, or the rule's for "auto"."""
+    if sweep.boost_depth == "auto":
+        return boost_depth_rule(10**fig.d, n_actions)
+    return int(sweep.boost_depth)
+
+
 PRESETS: dict[str, dict[str, Any]] = {
-    # the paper's protocol: 100 Garnets x 10 data-set pairs per H_E value
-    "paper": {},
+    # the paper's protocol, corrected: 100 Garnets x 10 data-set pairs per H_E value; the
+    # figures of one d share their data sets, the tree depth follows boost_depth_rule, and the
+    # state-only prior's CSI lines are drawn beside the paper's algorithms
+    "paper": {
+        "shared_data": True,
+        "boost_depth": "auto",
+        "algorithms": ALGORITHMS + ("CSI+state-only", "CSI-linear+state-only"),
+    },
+    # the first paper run (docs/figures/paper-v1): each figure draws its own data sets, depth 6
+    "paper-v1": {},
     # a first look in minutes: a few Garnets and data sets, a short grid
     "quick": {
         "n_garnets": 2,

@@ -36,7 +36,12 @@ from typing import Any
 import numpy as np
 
 from lfd_torch.atomic import atomic_write_text, write_all
-from lfd_torch.experiments.figures import FIGURES, Sweep, algorithm_overrides
+from lfd_torch.experiments.figures import (
+    FIGURES,
+    Sweep,
+    algorithm_overrides,
+    resolved_boost_depth,
+)
 
 __all__ = [
     "Unit",
@@ -112,10 +117,11 @@ def check_sweep(sweep: Sweep) -> Sweep:
         ("--steps", sweep.steps, 1, top),
         ("--boost-steps", sweep.boost_steps, 1, top),
         ("--solver-iterations", sweep.solver_iterations, 1, top),
-        ("--boost-depth", sweep.boost_depth, 1, LIMITS["boost_depth"]),
         ("--seed", sweep.seed, 0, LIMITS["seed"]),
     ):
         _integer(name, value, low, high)
+    if sweep.boost_depth != "auto":
+        _integer("--boost-depth", sweep.boost_depth, 1, LIMITS["boost_depth"])
     grid = tuple(sweep.h_grid)
     if not grid:
         raise ValueError("--h-grid needs at least one H_E value")
@@ -230,7 +236,7 @@ def unit_config(sweep: Sweep, unit: Unit, name: str, h_e: int) -> Any:
         gamma=sweep.gamma,
         seed=data_seed(sweep, unit, h_e) % 2**31,
         steps=sweep.boost_steps if boosted else sweep.steps,
-        boost_depth=sweep.boost_depth,
+        boost_depth=resolved_boost_depth(sweep, fig),
         no_progress=True,
         expert_trajectories=sweep.l_e,
         expert_horizon=h_e,
