@@ -401,10 +401,10 @@ class _Program:
         rows = []
         for trainer, run in zip(self.trainers, runs, strict=True):
             e = run.batch.expert
-            feats = trainer.classifier_features  # type: ignore[attr-defined]
+            mu_expert = trainer.mu_expert  # type: ignore[attr-defined]  # [N, k]
             flat = e.states.long() * n_a + e.actions.long()
             pairs, first, counts = _first_of_each(flat)
-            rows.append((pairs % n_a, feats[first, e.actions[first]], counts / len(flat)))
+            rows.append((pairs % n_a, mu_expert[first], counts / len(flat)))
         width = max(len(r[0]) for r in rows)
         self.theta = torch.zeros(p, k, dtype=torch.float64, device=self.device)
         self.mu = torch.zeros(p, width, k, dtype=torch.float64, device=self.device)

@@ -119,6 +119,7 @@ class SCIRLTrainer(Trainer):
         features = batch.gamma * mu_expert.unsqueeze(1).expand(n, n_a, -1).clone()
         features[torch.arange(n), d_e.actions] = mu_expert
         self.classifier_features = features  # [N, A, k]
+        self.mu_expert = mu_expert  # [N, k]: mu_E(s_i, a_i) of each expert pair
         return SCIRLScore(mu_fn, mu_expert.shape[1], n_a)
 
     def data_loss(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
