@@ -173,9 +173,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
 
+    from lfd_torch.data import Batch
     from lfd_torch.envs import make_garnet
     from lfd_torch.logging import RunLogger
-    from lfd_torch.train import Evaluator, _fit_inputs, garnet_problem
+    from lfd_torch.train import Evaluator, garnet_problem, make_trainer
 
     torch.set_num_threads(args.threads)
     modes = [m for m in args.modes if _available(m)]
@@ -197,7 +198,15 @@ def main() -> None:
                 problem = garnet_problem(garnet, d_e, d_ne, sweep.gamma)
                 cfg = unit_config(sweep, unit, "RCAL", h_e)
                 for mode in (["fast"] if not warm else []) + modes:
-                    trainer, batch, model = _fit_inputs(cfg, problem, RunLogger(None), None)
+                    trainer = make_trainer(cfg, problem, RunLogger(None))
+                    batch = Batch(
+                        problem.expert,
+                        problem.transitions,
+                        problem.n_actions,
+                        problem.gamma,
+                        problem.n_states,
+                    )
+                    model = problem.mdp if cfg.known_dynamics else None
                     trainer = _trainer(trainer, mode)
                     cpu = time.process_time()
                     result = trainer.fit(batch, mdp=model, evaluate=evaluator.policy)
