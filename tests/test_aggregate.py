@@ -12,6 +12,7 @@ import pytest
 
 from lfd_torch.evaluation import per_garnet_stats
 from lfd_torch.experiments import aggregate as A
+from lfd_torch.experiments import claims as C
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -315,10 +316,10 @@ def test_claim_rules_follow_the_papers_wording() -> None:
 def test_paired_interval_by_hand() -> None:
     # two Garnets, differences 1 and 3: the bootstrap means are 1, 2 or 3 (probability 1/4,
     # 1/2, 1/4), so the 95% percentile interval is [1, 3] around the mean difference 2
-    pair = A._paired({0: 1.0, 1: 3.0, 7: 9.0}, {0: 0.0, 1: 0.0})
+    pair = C._paired({0: 1.0, 1: 3.0, 7: 9.0}, {0: 0.0, 1: 0.0})
     assert pair == {"diff": 2.0, "low": 1.0, "high": 3.0, "n": 2}
-    assert A._paired({0: 1.0}, {0: 0.0}) is None  # one shared Garnet: no interval
-    assert A._paired(None, {0: 0.0}) is None
+    assert C._paired({0: 1.0}, {0: 0.0}) is None  # one shared Garnet: no interval
+    assert C._paired(None, {0: 0.0}) is None
 
 
 def with_garnets(rows: list[dict], figure: int, noise: dict[str, list[float]]) -> list[dict]:

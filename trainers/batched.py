@@ -194,8 +194,9 @@ class _Program:
     def __init__(self, trainers: list[Trainer], runs: list[_Run]) -> None:
         self.trainers, self.runs = trainers, runs
         first, run0 = trainers[0], runs[0]
-        self.n_states = run0.batch.n_states
-        self.n_actions = run0.batch.n_actions
+        assert run0.batch.n_states is not None  # fit_many batches tabular problems only
+        self.n_states: int = run0.batch.n_states
+        self.n_actions: int = run0.batch.n_actions
         self.gamma = run0.batch.gamma
         self.device = first.device
         self.margin = first.margin
@@ -222,9 +223,10 @@ class _Program:
     def _setup_linear(self) -> None:
         s, a = self.n_states, self.n_actions
         scores = [r.score for r in self.runs]
-        assert all(isinstance(sc, LinearScore) for sc in scores)
-        self.theta = torch.stack([sc.theta.detach() for sc in scores]).clone()  # [P, k, A]
-        features = scores[0].features  # type: ignore[union-attr]
+        linear = [sc for sc in scores if isinstance(sc, LinearScore)]
+        assert len(linear) == len(scores)
+        self.theta = torch.stack([sc.theta.detach() for sc in linear]).clone()  # [P, k, A]
+        features = linear[0].features
         self.tabular = isinstance(features, TabularFeatures)
         if not self.tabular:
             states = torch.arange(s, device=self.device)
@@ -395,8 +397,9 @@ class _Program:
         share of D_E (LSTD-mu's ``mu_E`` is a function of the pair, so equal pairs give equal
         rows of the large-margin term), padded to one width."""
         runs = self.runs
-        assert all(isinstance(r.score, SCIRLScore) for r in runs)
-        k = runs[0].score.theta.shape[0]  # type: ignore[union-attr]
+        scores = [r.score for r in runs if isinstance(r.score, SCIRLScore)]
+        assert len(scores) == len(runs)
+        k = int(scores[0].theta.shape[0])
         p, n_a = len(runs), self.n_actions
         rows = []
         for trainer, run in zip(self.trainers, runs, strict=True):
@@ -410,10 +413,10 @@ class _Program:
         self.mu = torch.zeros(p, width, k, dtype=torch.float64, device=self.device)
         self.row_weight = torch.zeros(p, width, 1, dtype=torch.float64, device=self.device)
         actions = torch.zeros(p, width, dtype=torch.long, device=self.device)
-        for i, (run, (a_e, mu, weight)) in enumerate(zip(runs, rows, strict=True)):
+        for i, (score, (a_e, mu, weight)) in enumerate(zip(scores, rows, strict=True)):
             m = len(a_e)
             self.mu[i, :m], self.row_weight[i, :m, 0], actions[i, :m] = mu, weight, a_e
-            self.theta[i] = run.score.theta.detach()  # type: ignore[union-attr]
+            self.theta[i] = score.theta.detach()
         # the classifier's features are gamma mu_E(s_i, a_i) off the expert's action and
         # mu_E(s_i, a_i) on it: Q_theta(s_i, a) = (theta^T mu_E(s_i, a_i)) x that factor
         self.on_expert = torch.nn.functional.one_hot(actions, n_a).to(torch.float64)
