@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from lfd_torch.data import Transitions
-from lfd_torch.features import StateActionFeatures
+from lfd_torch.features import StateActionFeatures, TabularFeatures, state_index
 from lfd_torch.mdp import (
     TabularMDP,
     chain_csr,
@@ -45,7 +45,34 @@ __all__ = [
     "LSPIResult",
     "lstdq",
     "lspi",
+    "DENSE_LIMIT",
+    "use_dual",
+    "KernelSystem",
+    "KernelFeatureExpectations",
+    "mean_lstd_mu_dual",
+    "occupancy",
 ]
+
+# The largest ``phi.dim * psi.dim`` for which LSTD-mu and LSPI work in the feature space (the
+# matrices of :class:`SampleSystem`, ``Omega`` ``[phi.dim, k]``): d <= 3 Garnets stay there, the
+# same numbers as ever. Beyond it (d = 4: 50,000 x 10,000 tabular, 25,000 x 5,000 RBF) they work
+# in the sample space, :class:`KernelSystem`: the same estimates up to rounding, in memory of the
+# size of the data.
+DENSE_LIMIT = 33_554_432
+
+
+def use_dual(phi: StateActionFeatures, dual: bool | None = None) -> bool:
+    """Whether LSTD works in the sample space (:class:`KernelSystem`): ``dual`` when given, else
+    above :data:`DENSE_LIMIT`."""
+    if dual is not None:
+        return bool(dual)
+    return phi.dim * phi.psi.dim > DENSE_LIMIT
+
+
+def _rows(width: int, limit: int = 4_194_304) -> int:
+    """Rows of a ``[rows, width]`` chunk of at most ``limit`` entries (32 MiB of float64)."""
+    return max(1, limit // max(1, width))
+
 
 # (states, actions) -> [N, k]
 RewardFeatures = Callable[[Tensor, Tensor], Tensor]
@@ -301,8 +328,9 @@ def lstd_mu(
     *,
     policy: Callable[[Tensor], Tensor] | None = None,
     ridge: float = 0.1,
-    system: SampleSystem | None = None,
-) -> LinearFeatureExpectations:
+    system: SampleSystem | KernelSystem | None = None,
+    dual: bool | None = None,
+) -> LinearFeatureExpectations | KernelFeatureExpectations:
     """LSTD-mu: ``A = sum phi(s,a) (phi(s,a) - gamma phi(s',a'))^T``, ``B = sum phi(s,a) xi^T``,
     ``Omega = (A + ridge I)^{-1} B`` (SPEC section 7).
 
@@ -312,9 +340,17 @@ def lstd_mu(
     transition; ``policy`` must be a function of the state alone (it is evaluated once per
     distinct next state). ``system`` reuses a :class:`SampleSystem` built on ``data``
     (off-policy only: the on-policy system is built on the pairs of consecutive steps).
+
+    ``dual`` (default: :func:`use_dual`, above :data:`DENSE_LIMIT`) solves in the sample space
+    (:class:`KernelSystem`) and returns a :class:`KernelFeatureExpectations`: the same estimate
+    up to rounding, without the ``[phi.dim, k]`` matrix Omega (4 GB for a d = 4 tabular basis).
     """
     if ridge <= 0:
         raise ValueError(f"LSTD-mu needs ridge > 0, got {ridge}")
+    if isinstance(system, KernelSystem) or (system is None and use_dual(phi, dual)):
+        kernel_system = system if isinstance(system, KernelSystem) else None
+        return _lstd_mu_dual(data, phi, xi, gamma, policy, ridge, kernel_system)
+    assert system is None or isinstance(system, SampleSystem)
     if policy is not None:
         system = SampleSystem.of(data, phi) if system is None else system.check(data)
         probs = policy(system.next_states_unique).to(torch.float64)  # [U, A]
@@ -481,6 +517,23 @@ def exact_mean_feature_values(
     return (y.T @ xi_pi).squeeze(0)
 
 
+def occupancy(mdp: TabularMDP, policy: Tensor, *, dense: Tensor | None = None) -> Tensor:
+    """``y = (I - gamma P_pi)^{-T} rho`` (rho uniform), ``[S]``: ``mu^pi(rho) = sum_s y_s
+    sum_a pi(a|s) xi(s, a)`` for any reward features. Dense LU up to 4096 states where the
+    model is not iterated, else the sparse fixed point (:func:`_adjoint_occupancy`)."""
+    if mdp.batch_shape:
+        raise ValueError("exact feature expectations take one MDP; loop over the batch")
+    s = mdp.n_states
+    pi = policy.to(torch.float64)
+    if s > 4096 or resolve_method(mdp) == "richardson":
+        return _adjoint_occupancy(mdp, pi)
+    p = mdp.dense_transitions() if dense is None else dense
+    p_pi = torch.einsum("sa,sat->st", pi, p)
+    eye = torch.eye(s, dtype=torch.float64, device=p_pi.device)
+    rho = torch.full((s, 1), 1.0 / s, dtype=torch.float64, device=p_pi.device)
+    return torch.linalg.solve((eye - float(mdp.gamma) * p_pi).T, rho).squeeze(-1)
+
+
 def exact_feature_expectations(
     mdp: TabularMDP, policy: Tensor, xi_table: Tensor, *, dense: Tensor | None = None
 ) -> Tensor:
@@ -541,7 +594,8 @@ def lspi(
     ridge: float = 1e-2,
     tol: float = 1e-2,
     max_iter: int = 30,
-    system: SampleSystem | None = None,
+    system: SampleSystem | KernelSystem | None = None,
+    dual: bool | None = None,
 ) -> LSPIResult:
     """LSPI: LSTDQ evaluation + greedy improvement from ``w = 0`` until ``||w' - w|| < tol`` or
     ``max_iter`` iterations (SPEC section 7). ``rewards`` are the candidate reward at the
@@ -552,6 +606,9 @@ def lspi(
     data) is computed once; an iteration costs the greedy policy at the distinct next states,
     one ``F^T G_pi`` product and a solve on the features the data activates. Every iterate is
     the one :func:`lstdq` computes from the previous greedy policy (a test checks it).
+
+    ``dual`` (default: :func:`use_dual`), or a :class:`KernelSystem` as ``system``: the same
+    iterates up to rounding, solved in the sample space (``N x N`` systems, for wide bases).
     """
     if len(data) == 0:
         raise ValueError("LSPI needs transitions (D_R is empty)")
@@ -559,7 +616,12 @@ def lspi(
 
     if ridge <= 0:
         raise ValueError(f"LSPI needs ridge > 0 (SPEC: 1e-3 to 0.1), got {ridge}")
+    if isinstance(system, KernelSystem) or (system is None and use_dual(phi, dual)):
+        kernel_system = KernelSystem.of(data, phi) if system is None else system.check(data)
+        assert isinstance(kernel_system, KernelSystem)
+        return _lspi_dual(kernel_system, phi, rewards, gamma, ridge, tol, max_iter)
     system = SampleSystem.of(data, phi) if system is None else system.check(data)
+    assert isinstance(system, SampleSystem)
     psi_u = system.psi_u  # [U, k] on the restricted columns: Q(u, .) = psi(u)^T W
     n_a = phi.n_actions
     w = torch.zeros(phi.dim, dtype=torch.float64, device=psi_u.device)
@@ -591,3 +653,250 @@ def lspi(
         if done:
             break
     return result
+
+
+class KernelSystem:
+    """LSTD for ``phi = psi ⊗ e_a`` in the sample space, for bases too wide for
+    :class:`SampleSystem` (d = 4: ``phi.dim`` 50,000 tabular, 25,000 RBF).
+
+    LSTDQ and LSTD-mu solve ``(F^T (F - gamma G) + ridge I) x = F^T Y``; the solution lies in
+    the row space of F, ``x = F^T alpha``, with ``(F F^T - gamma G F^T + ridge I) alpha = Y``: an
+    ``N x N`` system whose matrices are kernels of the samples,
+    ``(F F^T)[n, m] = [a_n = a_m] psi(s_n)^T psi(s_m)`` and
+    ``(G F^T)[n, m] = live_n pi(a_m|s'_n) psi(s'_n)^T psi(s_m)``. Nothing of the size of the
+    basis is built but ``psi`` at the distinct states of the data (for a tabular basis not even
+    that: their kernel is the identity). The estimates are the feature-space ones up to rounding
+    (a test compares them).
+    """
+
+    def __init__(
+        self,
+        phi: StateActionFeatures,
+        states: Tensor,
+        actions: Tensor,
+        next_states: Tensor,
+        terminated: Tensor | None = None,
+    ) -> None:
+        if len(states) == 0:
+            raise ValueError("LSTD needs transitions (the data set is empty)")
+        self.phi, self.n_a = phi, phi.n_actions
+        self.n_samples = n = len(states)
+        self.actions = actions.long()
+        uniq, inv = torch.unique(next_states, dim=0, return_inverse=True)
+        self.next_states_unique, self.inv = uniq, inv
+        z, z_inv = torch.unique(torch.cat([states, uniq]), dim=0, return_inverse=True)
+        self.z_states = z  # the distinct states of the data (s and s')
+        self.at_sample, self.at_next = z_inv[:n], z_inv[n:]  # [N] and [U] indices into z
+        self.tabular = isinstance(phi.psi, TabularFeatures) and not states.dtype.is_floating_point
+        dev = states.device
+        self.n_states_psi = int(phi.psi.n_states or 0)
+        if self.tabular:
+            self.z_index = state_index(z, self.n_states_psi)
+            kz = torch.eye(len(z), dtype=torch.float64, device=dev)  # one-hot: orthonormal
+            self.psi_z = None
+        else:
+            step = _rows(phi.psi.dim)
+            self.psi_z = torch.cat(
+                [phi.psi(z[i : i + step]).to(torch.float64) for i in range(0, len(z), step)]
+            )  # [Z, k]
+            kz = self.psi_z @ self.psi_z.T
+        self.kz = kz
+        self.onehot = nn_one_hot(self.actions, self.n_a).to(torch.float64)  # [N, A]
+        k_ss = kz[self.at_sample][:, self.at_sample]
+        self.fft = k_ss * (self.actions.unsqueeze(1) == self.actions.unsqueeze(0))
+        live = None if terminated is None or not bool(terminated.any()) else ~terminated
+        self.live = live
+        k_next = kz[self.at_next[inv]][:, self.at_sample]  # [N, N]: psi(s'_n)^T psi(s_m)
+        if live is not None:
+            k_next = k_next * live.unsqueeze(1).to(k_next.dtype)
+        self.k_next = k_next
+        self.eye = torch.eye(n, dtype=torch.float64, device=dev)
+
+    @classmethod
+    def of(cls, data: Transitions, phi: StateActionFeatures) -> KernelSystem:
+        """The system of every transition of ``data``."""
+        return cls(phi, data.states, data.actions, data.next_states, data.terminated)
+
+    def check(self, data: Transitions) -> KernelSystem:
+        """``self`` if it was built on ``data`` (same number of transitions), else an error."""
+        if self.n_samples != len(data):
+            raise ValueError(
+                f"this KernelSystem was built on {self.n_samples} transitions, the data has "
+                f"{len(data)}: build it with KernelSystem.of(data, phi)"
+            )
+        return self
+
+    def matrix(self, next_probs: Tensor, gamma: float, ridge: float) -> Tensor:
+        """``F F^T - gamma G F^T + ridge I`` for the next-action probabilities of each
+        transition ``[N, A]`` (``pi(.|s'_n)``, or the action taken next on-policy)."""
+        p = next_probs.to(torch.float64)[:, self.actions]  # [n, m] = pi(a_m | s'_n)
+        return self.fft - gamma * (self.k_next * p) + ridge * self.eye
+
+    def kernel(self, states: Tensor) -> Tensor:
+        """``psi(s)^T psi(s_m)`` for query states and every sample, ``[n, N]``."""
+        if self.tabular:
+            idx = state_index(states, self.n_states_psi)
+            at = self.z_index[self.at_sample]
+            return (idx.unsqueeze(1) == at.unsqueeze(0)).to(torch.float64)
+        assert self.psi_z is not None
+        return self.phi.psi(states).to(torch.float64) @ self.psi_z[self.at_sample].T
+
+    def primal(self, alpha: Tensor) -> Tensor:
+        """``F^T alpha`` in the full basis ``[phi.dim, *alpha.shape[1:]]`` (index ``j A + a``)."""
+        a = alpha.to(torch.float64)
+        rest = a.shape[1:]
+        if self.tabular:
+            out = torch.zeros(self.phi.dim, *rest, dtype=torch.float64, device=a.device)
+            rows = self.z_index[self.at_sample] * self.n_a + self.actions
+            return out.index_add_(0, rows, a)
+        assert self.psi_z is not None
+        flat = a.reshape(self.n_samples, -1)  # [N, m]
+        per = flat.unsqueeze(1) * self.onehot.unsqueeze(-1)  # [N, A, m]
+        out = torch.einsum("nk,nam->kam", self.psi_z[self.at_sample], per)
+        return out.reshape(self.phi.dim, *rest)
+
+    def mean_weights(self, policy: Tensor) -> Tensor:
+        """``v_m = phi(s_m, a_m)^T w`` with ``w = mean_s psi(s) ⊗ pi(.|s)`` over every state
+        (rho uniform) for a policy ``[S, A]``: ``mu^pi(rho) = v^T alpha`` for ``x = F^T alpha``."""
+        pi = policy.to(torch.float64)
+        n_states = pi.shape[0]
+        if self.tabular:
+            return pi[self.z_index[self.at_sample], self.actions] / n_states
+        assert self.psi_z is not None
+        psi, step = self.phi.psi, _rows(self.phi.psi.dim)
+        all_states = torch.arange(n_states, device=pi.device)
+        w = torch.zeros(psi.dim, self.n_a, dtype=torch.float64, device=pi.device)
+        for i in range(0, n_states, step):
+            w += psi(all_states[i : i + step]).to(torch.float64).T @ pi[i : i + step]
+        w = w / n_states
+        return (self.psi_z[self.at_sample] * w[:, self.actions].T).sum(-1)
+
+
+def _xi_dot(xi: RewardFeatures, states: Tensor, actions: Tensor, z: Tensor) -> Tensor:
+    """``sum_n z_n xi(s_n, a_n)``, ``[k]``, a chunk of samples at a time."""
+    out: Tensor | None = None
+    step = 256
+    for i in range(0, len(states), step):
+        f = xi(states[i : i + step], actions[i : i + step]).to(torch.float64)
+        part = z[i : i + step].to(torch.float64) @ f
+        out = part if out is None else out + part
+    assert out is not None
+    return out
+
+
+@dataclass
+class KernelFeatureExpectations:
+    """``mu(s, a) = phi(s, a)^T F^T C``: LSTD-mu in the sample space (:class:`KernelSystem`),
+    ``C = (F F^T - gamma G F^T + ridge I)^{-1} Y`` ``[N, k]``; the interface of
+    :class:`LinearFeatureExpectations` (``omega = F^T C`` is built only when asked for)."""
+
+    system: KernelSystem
+    coef: Tensor  # [N, k]
+    phi: StateActionFeatures
+
+    @property
+    def omega(self) -> Tensor:
+        return self.system.primal(self.coef)
+
+    def _chunks(self, states: Tensor):
+        step = _rows(self.system.n_samples)
+        for i in range(0, len(states), step):
+            yield i, self.system.kernel(states[i : i + step])
+
+    def __call__(self, states: Tensor, actions: Tensor | None = None) -> Tensor:
+        """``[N, k]`` for given actions, ``[N, A, k]`` for every action."""
+        parts = []
+        hot = self.system.onehot  # [N_samples, A]
+        for i, k in self._chunks(states):
+            if actions is None:
+                parts.append(
+                    torch.stack([(k * hot[:, a]) @ self.coef for a in range(self.system.n_a)], 1)
+                )
+            else:
+                same = hot[:, actions[i : i + len(k)].long()].T  # [n, N]
+                parts.append((k * same) @ self.coef)
+        return torch.cat(parts)
+
+    def dot(self, states: Tensor, theta: Tensor) -> Tensor:
+        """``theta^T mu(s, a)`` for every action, ``[N, A]`` (differentiable in theta)."""
+        c = self.coef.to(theta.dtype) @ theta  # [N_samples]
+        per = c.unsqueeze(-1) * self.system.onehot.to(theta.dtype)  # [N_samples, A]
+        return torch.cat([k.to(theta.dtype) @ per for _, k in self._chunks(states)])
+
+
+def _lstd_mu_dual(
+    data: Transitions,
+    phi: StateActionFeatures,
+    xi: RewardFeatures,
+    gamma: float,
+    policy: Callable[[Tensor], Tensor] | None,
+    ridge: float,
+    system: KernelSystem | None,
+) -> KernelFeatureExpectations:
+    if policy is not None:
+        system = KernelSystem.of(data, phi) if system is None else system.check(data)
+        probs = policy(system.next_states_unique).to(torch.float64)[system.inv]  # [N, A]
+        y = xi(data.states, data.actions).to(torch.float64)
+    else:
+        nxt = data.next_actions()
+        keep = nxt.valid | data.terminated
+        if not bool(keep.any()):
+            raise ValueError(
+                "on-policy LSTD-mu needs trajectories of at least two transitions "
+                "(each pair (s, a), (s', a') comes from one trajectory)"
+            )
+        s, a, s2 = data.states[keep], data.actions[keep], data.next_states[keep]
+        system = KernelSystem(phi, s, a, s2, data.terminated[keep])
+        probs = nn_one_hot(nxt.actions[keep], phi.n_actions).to(torch.float64)
+        y = xi(s, a).to(torch.float64)
+    coef = torch.linalg.solve(system.matrix(probs, gamma, ridge), y)
+    return KernelFeatureExpectations(system, coef, phi)
+
+
+def mean_lstd_mu_dual(
+    system: KernelSystem,
+    data: Transitions,
+    xi: RewardFeatures,
+    gamma: float,
+    policy: Tensor,
+    *,
+    ridge: float = 0.1,
+) -> Tensor:
+    """Off-policy LSTD-mu's ``mu^pi(rho) = mean_s sum_a pi(a|s) mu(s, a)`` (rho uniform) for a
+    policy ``[S, A]``, ``[k]``, by the adjoint system: ``v^T A^{-1} Y = (A^{-T} v)^T Y``, one
+    right-hand side instead of the k columns of Y."""
+    pi = policy.to(torch.float64)
+    probs = pi[system.next_states_unique][system.inv]  # [N, A]
+    v = system.mean_weights(pi)
+    z = torch.linalg.solve(system.matrix(probs, gamma, ridge).T, v)
+    return _xi_dot(xi, data.states, data.actions, z)
+
+
+def _lspi_dual(
+    system: KernelSystem,
+    phi: StateActionFeatures,
+    rewards: Tensor,
+    gamma: float,
+    ridge: float,
+    tol: float,
+    max_iter: int,
+) -> LSPIResult:
+    from lfd_torch.setpolicy import greedy_policy
+
+    r = rewards.to(torch.float64)
+    k_u = system.kz[system.at_next][:, system.at_sample]  # [U, N]
+    alpha = torch.zeros_like(r)
+    q_u = torch.zeros(len(k_u), phi.n_actions, dtype=torch.float64, device=r.device)
+    iterations, done = 0, False
+    while iterations < max_iter:
+        iterations += 1
+        probs = greedy_policy(q_u.unsqueeze(0)).squeeze(0)  # [U, A]
+        alpha_new = torch.linalg.solve(system.matrix(probs[system.inv], gamma, ridge), r)
+        q_u = k_u @ (alpha_new.unsqueeze(-1) * system.onehot)
+        d = alpha_new - alpha
+        # ||F^T alpha' - F^T alpha|| = sqrt(d^T F F^T d): the feature-space stopping rule
+        done = float((d @ (system.fft @ d)).clamp_min(0.0).sqrt()) < tol
+        alpha = alpha_new
+        if done:
+            break
+    return LSPIResult(system.primal(alpha), phi, iterations, done)

@@ -21,6 +21,8 @@ __all__ = [
     "StateActionFeatures",
     "checkerboard_centres",
     "state_index",
+    "TabledFeatures",
+    "tabled",
 ]
 
 
@@ -126,9 +128,24 @@ class RBFFeatures(StateFeatures):
     # the largest ``N_S x k`` table kept in memory (entries; 32 MiB of float64)
     TABLE_LIMIT = 4_194_304
 
-    def _rbf(self, x: Tensor) -> Tensor:
+    # the largest ``[N, k, d]`` difference tensor built at once (entries; 32 MiB of float64):
+    # beyond it the rows are computed in chunks (the same numbers, element by element)
+    CHUNK_LIMIT = 4_194_304
+
+    def _rbf_rows(self, x: Tensor) -> Tensor:
         sq = ((x.unsqueeze(-2) - self.centres) ** 2).sum(-1)
         return torch.exp(-sq / self.sigma)
+
+    def _rbf(self, x: Tensor) -> Tensor:
+        per_row = self.dim * x.shape[-1]
+        if x.dim() != 2 or x.shape[0] * per_row <= self.CHUNK_LIMIT:
+            return self._rbf_rows(x)
+        # d = 4: 10^4 states x 5,000 centres x 4 coordinates would be a 1.6 GB temporary
+        step = max(1, self.CHUNK_LIMIT // per_row)
+        out = torch.empty(x.shape[0], self.dim, dtype=x.dtype, device=x.device)
+        for i in range(0, len(x), step):
+            out[i : i + step] = self._rbf_rows(x[i : i + step])
+        return out
 
     def forward(self, states: Tensor) -> Tensor:
         if not states.dtype.is_floating_point and self._table is not None:
@@ -211,6 +228,43 @@ class ObservationFeatures(StateFeatures):
         return ((states.to(torch.float64) - self.shift) / self.scale).to(self.dtype)
 
 
+class TabledFeatures(StateFeatures):
+    """``psi`` of every state computed once and read by index (integer states; float inputs go
+    to ``base``): for a basis that does not keep its own table (a d = 4 RBF basis, 10^4 x 5,000
+    entries, 400 MB) but is evaluated at every state many times in one fit. The same numbers."""
+
+    n_states: int
+    table: Tensor
+
+    def __init__(self, base: StateFeatures) -> None:
+        super().__init__()
+        if base.n_states is None:
+            raise ValueError("TabledFeatures needs a basis with a state count")
+        self.base = base
+        self.n_states, self.dim = int(base.n_states), base.dim
+        self.register_buffer("table", base.all_states(), persistent=False)
+
+    def forward(self, states: Tensor) -> Tensor:
+        if states.dtype.is_floating_point:
+            return self.base(states)
+        return self.table[state_index(states, self.n_states)]
+
+
+def tabled(psi: StateFeatures, limit: int = 67_108_864) -> StateFeatures:
+    """``psi`` itself if it is tabular, keeps its own table or would need more than ``limit``
+    entries (512 MiB of float64), else :class:`TabledFeatures` of it."""
+    if isinstance(psi, TabularFeatures | TabledFeatures) or psi.n_states is None:
+        return psi
+    if getattr(psi, "_table", None) is not None or psi.n_states * psi.dim > limit:
+        return psi
+    return TabledFeatures(psi)
+
+
+# the largest ``[N, k]`` block of state features :meth:`StateActionFeatures.contract` builds at
+# once (entries; 32 MiB of float64)
+CONTRACT_LIMIT = 4_194_304
+
+
 class StateActionFeatures(nn.Module):
     """``phi(s, a) = psi(s) ⊗ e_a``, dimension ``psi.dim * n_actions``.
 
@@ -239,13 +293,24 @@ class StateActionFeatures(nn.Module):
         w = weight.reshape(self.psi.dim, self.n_actions, *weight.shape[1:])
         if isinstance(self.psi, TabularFeatures) and not states.dtype.is_floating_point:
             return w[state_index(states, self.psi.n_states)]
-        f = self.psi(states).to(weight.dtype)
-        return torch.einsum("nk,ka...->na...", f, w)
+        step = max(1, CONTRACT_LIMIT // max(1, self.psi.dim))
+        if len(states) <= step:
+            f = self.psi(states).to(weight.dtype)
+            return torch.einsum("nk,ka...->na...", f, w)
+        # many states of a wide basis (d = 4 RBF: [10^4, 5,000]): psi(s) a chunk at a time
+        return torch.cat(
+            [
+                torch.einsum("nk,ka...->na...", self.psi(states[i : i + step]).to(w.dtype), w)
+                for i in range(0, len(states), step)
+            ]
+        )
 
     def forward(self, states: Tensor, actions: Tensor | None = None) -> Tensor:
         f = self.psi(states)  # [N, k]
+        if actions is not None:
+            # the row of the chosen action only: psi_j(s) * [a' = a], the products the
+            # [N, A, k*A] table of every action holds at its row a (without building it)
+            hot = nn.functional.one_hot(actions.long(), self.n_actions).to(f.dtype)
+            return (f.unsqueeze(-1) * hot.unsqueeze(-2)).flatten(-2)
         eye = torch.eye(self.n_actions, dtype=f.dtype, device=f.device)
-        every = (f.unsqueeze(-2).unsqueeze(-1) * eye.unsqueeze(-2)).flatten(-2)  # [N, A, k*A]
-        if actions is None:
-            return every
-        return every.gather(-2, actions.long().view(-1, 1, 1).expand(-1, 1, self.dim)).squeeze(-2)
+        return (f.unsqueeze(-2).unsqueeze(-1) * eye.unsqueeze(-2)).flatten(-2)  # [N, A, k*A]

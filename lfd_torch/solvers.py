@@ -22,19 +22,32 @@ import torch
 from torch import Tensor
 
 from lfd_torch.batch_rl import (
+    DENSE_LIMIT,
+    KernelSystem,
     LSPIResult,
     RewardFeatures,
     SampleSystem,
     exact_mean_feature_values,
     lspi,
     lstd_mu,
+    mean_lstd_mu_dual,
+    occupancy,
+    use_dual,
 )
 from lfd_torch.data import Transitions
-from lfd_torch.features import StateActionFeatures
+from lfd_torch.features import StateActionFeatures, StateFeatures, TabularFeatures
 from lfd_torch.mdp import TabularMDP, fast_method, resolve_method, solve
 from lfd_torch.setpolicy import greedy_policy
 
-__all__ = ["RewardLike", "Solver", "ExactSolver", "LSPISolver", "mean_feature_expectation"]
+__all__ = [
+    "RewardLike",
+    "Solver",
+    "ExactSolver",
+    "LSPISolver",
+    "mean_feature_expectation",
+    "RewardFeatureTable",
+    "DENSE_LIMIT",
+]
 
 # A reward table [S, A], or a function (states, actions) -> [N] (e.g. theta^T xi(s, a)).
 RewardLike = Tensor | Callable[[Tensor, Tensor], Tensor]
@@ -85,24 +98,117 @@ def _reward_table(
     return table
 
 
+class RewardFeatureTable:
+    """The reward features ``xi(s, a)`` of every pair, ``[S, A, k]``, held implicitly: by the
+    state basis ``psi`` and the kind (``state``: ``xi = psi(s)``; ``state-action``: ``psi(s) ⊗
+    e_a``), for problems whose dense table would not fit (d = 4 tabular: 10^4 x 5 x 10^4
+    float64, 4 GB). It answers what the trajectory-matching algorithms and :class:`ExactSolver`
+    ask of the table (its ``shape``, ``min`` / ``max``, ``theta^T xi``, ``sum_s y_s sum_a pi(a|s)
+    xi(s, a)``), a tabular basis by indexing (``theta^T xi(s, a) = theta[s]``), another a chunk
+    of states at a time. :meth:`dense` gives the table itself (for small problems and tests).
+    """
+
+    dtype = torch.float64
+
+    def __init__(
+        self, psi: StateFeatures, n_states: int, n_actions: int, kind: str = "state"
+    ) -> None:
+        if kind not in ("state", "state-action"):
+            raise ValueError(f"kind must be 'state' or 'state-action', got {kind!r}")
+        self.psi, self.kind = psi, kind
+        self.n_states, self.n_actions = int(n_states), int(n_actions)
+        self.k = psi.dim * (n_actions if kind == "state-action" else 1)
+        self.tabular = isinstance(psi, TabularFeatures)
+        self.device = next(iter(psi.buffers()), torch.empty(0)).device
+        self._step = max(1, 4_194_304 // max(1, psi.dim))  # states per [n, psi.dim] chunk
+
+    @property
+    def shape(self) -> torch.Size:
+        return torch.Size((self.n_states, self.n_actions, self.k))
+
+    def _chunks(self):
+        all_states = torch.arange(self.n_states, device=self.device)
+        for i in range(0, self.n_states, self._step):
+            yield i, self.psi(all_states[i : i + self._step]).to(torch.float64)
+
+    def _extreme(self, largest: bool) -> float:
+        if self.tabular:  # one-hot rows: 1, and 0 unless there is one state
+            values = [1.0] + ([0.0] if self.n_states > 1 else [])
+        else:
+            values = [float(f.max() if largest else f.min()) for _, f in self._chunks()]
+        if self.kind == "state-action" and self.n_actions > 1:
+            values.append(0.0)  # the other actions' blocks
+        return max(values) if largest else min(values)
+
+    def min(self) -> float:
+        return self._extreme(False)
+
+    def max(self) -> float:
+        return self._extreme(True)
+
+    def reward(self, theta: Tensor) -> Tensor:
+        """``theta^T xi(s, a)`` at every pair, ``[S, A]``."""
+        theta = theta.to(torch.float64)
+        s, a = self.n_states, self.n_actions
+        if self.kind == "state-action":
+            if self.tabular:
+                table = theta.reshape(s, a) + 0.0  # a copy (and +0.0 for -0.0, as a sum)
+            else:
+                w = theta.reshape(self.psi.dim, a)
+                table = torch.cat([f @ w for _, f in self._chunks()])
+            return table
+        if self.tabular:
+            r = theta + 0.0
+        else:
+            r = torch.cat([f @ theta for _, f in self._chunks()])
+        return r.unsqueeze(-1).expand(s, a).contiguous()
+
+    def weighted_sum(self, y: Tensor, policy: Tensor) -> Tensor:
+        """``sum_s y_s sum_a pi(a|s) xi(s, a)``, ``[k]``, for state weights ``y`` ``[S]``."""
+        pi = policy.to(torch.float64)
+        yp = y.to(torch.float64).unsqueeze(-1) * pi  # [S, A]
+        if self.kind == "state":
+            yp = yp.sum(-1, keepdim=True)
+        if self.tabular:
+            return yp.flatten()  # feature j * A + a of state j (state kind: j)
+        out = torch.zeros(self.psi.dim, yp.shape[-1], dtype=torch.float64, device=yp.device)
+        for i, f in self._chunks():
+            out += f.T @ yp[i : i + len(f)]
+        return out.flatten()
+
+    def dense(self) -> Tensor:
+        """The table ``[S, A, k]`` itself."""
+        all_states = torch.arange(self.n_states, device=self.device)
+        f = self.psi(all_states).to(torch.float64)
+        if self.kind == "state":
+            return f.unsqueeze(1).expand(-1, self.n_actions, -1).contiguous()
+        return StateActionFeatures(self.psi, self.n_actions)(all_states).to(torch.float64)
+
+
 class ExactSolver:
     """Known dynamics: exact policy iteration and exact feature expectations.
 
     Args:
         mdp: the model (unbatched); its own reward is ignored.
-        xi_table: the reward features ``xi(s, a)`` of every pair, ``[S, A, k]``.
+        xi_table: the reward features ``xi(s, a)`` of every pair, ``[S, A, k]``, or a
+            :class:`RewardFeatureTable` (feature expectations through the occupancy ``y``:
+            ``sum_s y_s sum_a pi(a|s) xi(s, a)``, without the table).
     """
 
-    def __init__(self, mdp: TabularMDP, xi_table: Tensor) -> None:
+    def __init__(self, mdp: TabularMDP, xi_table: Tensor | RewardFeatureTable) -> None:
         if mdp.batch_shape:
             raise ValueError("ExactSolver takes one MDP, not a batch; loop over mdp[i]")
-        if xi_table.shape[:2] != (mdp.n_states, mdp.n_actions) or xi_table.dim() != 3:
+        if tuple(xi_table.shape[:2]) != (mdp.n_states, mdp.n_actions) or len(xi_table.shape) != 3:
             raise ValueError(
                 f"xi_table must be [S, A, k] with S, A = {mdp.n_states}, {mdp.n_actions}, got "
                 f"{tuple(xi_table.shape)}"
             )
         self.mdp = mdp
-        self.xi_table = xi_table.to(device=mdp.device, dtype=torch.float64)
+        self.xi_table = (
+            xi_table
+            if isinstance(xi_table, RewardFeatureTable)
+            else xi_table.to(device=mdp.device, dtype=torch.float64)
+        )
         self.n_states, self.n_actions = mdp.n_states, mdp.n_actions
         self.calls = 0
         self._last_actions: Tensor | None = None
@@ -134,6 +240,9 @@ class ExactSolver:
 
     def feature_expectations(self, policy: Tensor) -> Tensor:
         # mu^pi(rho) = mean_s sum_a pi(a|s) mu^pi(s, a) = mean_s V^pi_xi(s): no [S, A, k] needed
+        if isinstance(self.xi_table, RewardFeatureTable):
+            y = occupancy(self.mdp, policy, dense=self._dense)
+            return self.xi_table.weighted_sum(y, policy)
         return exact_mean_feature_values(self.mdp, policy, self.xi_table, dense=self._dense)
 
 
@@ -154,6 +263,8 @@ class LSPISolver:
         ridge: LSTDQ's ridge (SPEC: 1e-3 to 0.1; 1e-2 by default).
         mu_ridge: LSTD-mu's ridge (SPEC section 7: 0.1).
         tol, max_iter: LSPI's stopping rule.
+        dual: solve LSPI and LSTD-mu in the sample space (:class:`~lfd_torch.batch_rl.
+            KernelSystem`); default: above :data:`~lfd_torch.batch_rl.DENSE_LIMIT` (d = 4).
     """
 
     def __init__(
@@ -168,6 +279,7 @@ class LSPISolver:
         mu_ridge: float = 0.1,
         tol: float = 1e-2,
         max_iter: int = 30,
+        dual: bool | None = None,
     ) -> None:
         n_states = phi.psi.n_states if n_states is None else n_states
         if n_states is None:
@@ -182,8 +294,12 @@ class LSPISolver:
         self.calls = 0
         self.last: LSPIResult | None = None
         self._all_states = torch.arange(self.n_states, device=data.states.device)
-        # F^T F and the next-state aggregates of D_R: shared by every LSPI and LSTD-mu call
-        self.system = SampleSystem.of(data, phi)
+        # F^T F and the next-state aggregates of D_R (the sample kernels for a wide basis):
+        # shared by every LSPI and LSTD-mu call
+        self.dual = use_dual(phi, dual)
+        self.system: SampleSystem | KernelSystem = (
+            KernelSystem.of(data, phi) if self.dual else SampleSystem.of(data, phi)
+        )
 
     def rewards_at_samples(self, reward: RewardLike) -> Tensor:
         """``r_i = R(s_i, a_i)`` on D_R, ``[N]``."""
@@ -214,6 +330,10 @@ class LSPISolver:
 
     def feature_expectations(self, policy: Tensor) -> Tensor:
         pi = policy.to(device=self._all_states.device, dtype=torch.float64)
+        if isinstance(self.system, KernelSystem):
+            return mean_lstd_mu_dual(
+                self.system, self.data, self.xi, self.gamma, pi, ridge=self.mu_ridge
+            )
         mu = lstd_mu(
             self.data,
             self.phi,

@@ -26,11 +26,11 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from lfd_torch.batch_rl import RewardFeatures, lstd_mu, monte_carlo_mu
+from lfd_torch.batch_rl import DENSE_LIMIT, RewardFeatures, lstd_mu, monte_carlo_mu
 from lfd_torch.data import Transitions
-from lfd_torch.features import StateActionFeatures, StateFeatures
+from lfd_torch.features import StateActionFeatures, StateFeatures, tabled
 from lfd_torch.mdp import TabularMDP
-from lfd_torch.solvers import ExactSolver, LSPISolver, Solver
+from lfd_torch.solvers import ExactSolver, LSPISolver, RewardFeatureTable, Solver
 from lfd_torch.trainers.base import Batch, FitResult, Trainer
 
 __all__ = [
@@ -42,6 +42,7 @@ __all__ = [
     "TrajectoryMatchingTrainer",
     "make_reward_features",
     "reward_feature_table",
+    "reward_features_of",
     "expert_feature_expectations",
 ]
 
@@ -70,6 +71,28 @@ def reward_feature_table(
     return xi(s, a).to(torch.float64).reshape(n_states, n_actions, -1)
 
 
+def reward_features_of(
+    psi: StateFeatures,
+    n_states: int,
+    n_actions: int,
+    kind: RewardFeatureKind = "state",
+    *,
+    implicit: bool | None = None,
+) -> Tensor | RewardFeatureTable:
+    """``xi`` over all pairs for the run: the dense table ``[S, A, k]`` of
+    :func:`reward_feature_table` when it has at most :data:`~lfd_torch.batch_rl.DENSE_LIMIT`
+    entries (d <= 3), else (or with ``implicit=True``) a
+    :class:`~lfd_torch.solvers.RewardFeatureTable` that never builds it."""
+    k = psi.dim * (n_actions if kind == "state-action" else 1)
+    if implicit is None:
+        implicit = n_states * n_actions * k > DENSE_LIMIT
+    if implicit:
+        return RewardFeatureTable(psi, n_states, n_actions, kind)
+    device = next(iter(psi.buffers()), torch.empty(0)).device
+    xi = make_reward_features(psi, n_actions, kind)
+    return reward_feature_table(xi, n_states, n_actions, device)
+
+
 def expert_feature_expectations(
     expert: Transitions,
     phi: StateActionFeatures,
@@ -78,13 +101,14 @@ def expert_feature_expectations(
     *,
     method: Literal["lstd", "monte-carlo"] = "lstd",
     ridge: float = 0.1,
+    dual: bool | None = None,
 ) -> Tensor:
     """``mu_E(rho)``: the mean over the expert's trajectory start states of its estimate at
     ``(s_0, a_0)`` (SPEC 7), by on-policy LSTD-mu on D_E or by Monte-Carlo sums. ``[k]``."""
     starts = expert.trajectory_starts()
     s0, a0 = expert.states[starts], expert.actions[starts]
     if method == "lstd":
-        return lstd_mu(expert, phi, xi, gamma, ridge=ridge)(s0, a0).mean(0)
+        return lstd_mu(expert, phi, xi, gamma, ridge=ridge, dual=dual)(s0, a0).mean(0)
     if method == "monte-carlo":
         return monte_carlo_mu(expert, xi, gamma)[starts].mean(0)
     raise ValueError(f"method must be 'lstd' or 'monte-carlo', got {method!r}")
@@ -92,11 +116,13 @@ def expert_feature_expectations(
 
 @dataclass
 class Problem:
-    """What the algorithm's hooks see: the solver, ``xi`` over all pairs ``[S, A, k]``, the
-    expert's ``mu_E(rho)`` ``[k]``, the data and the discount."""
+    """What the algorithm's hooks see: the solver, ``xi`` over all pairs ``[S, A, k]`` (a
+    tensor, or for large problems a :class:`~lfd_torch.solvers.RewardFeatureTable` with the same
+    ``shape``, ``device``, ``min()`` and ``max()``), the expert's ``mu_E(rho)`` ``[k]``, the data
+    and the discount."""
 
     solver: Solver
-    xi_table: Tensor
+    xi_table: Tensor | RewardFeatureTable
     mu_expert: Tensor
     batch: Batch
 
@@ -106,6 +132,8 @@ class Problem:
 
     def reward(self, theta: Tensor) -> Tensor:
         """``R_theta = theta^T xi`` over all (s, a), ``[S, A]``."""
+        if isinstance(self.xi_table, RewardFeatureTable):
+            return self.xi_table.reward(theta)
         return self.xi_table @ theta
 
 
@@ -143,6 +171,10 @@ class TrajectoryMatchingTrainer(Trainer):
         lspi_ridge: LSTDQ's ridge when the dynamics are unknown (SPEC: 1e-3 to 0.1).
         mu_ridge: LSTD-mu's ridge (expert and, off-policy, candidate policies; SPEC: 0.1).
         lspi_tol, lspi_max_iter: LSPI's stopping rule (SPEC: 1e-2, 30).
+        implicit: hold ``xi`` over all pairs implicitly and solve LSTD in the sample space
+            (:class:`~lfd_torch.solvers.RewardFeatureTable`, :class:`~lfd_torch.batch_rl.
+            KernelSystem`); default: above :data:`~lfd_torch.batch_rl.DENSE_LIMIT` entries (d = 4
+            Garnets), the same results up to rounding in memory of the size of the data.
         **kwargs: the :class:`~lfd_torch.trainers.base.Trainer` options (seed, device, logger, ...).
     """
 
@@ -160,6 +192,7 @@ class TrajectoryMatchingTrainer(Trainer):
         mu_ridge: float = 0.1,
         lspi_tol: float = 1e-2,
         lspi_max_iter: int = 30,
+        implicit: bool | None = None,
         **kwargs: object,
     ) -> None:
         super().__init__(steps=0, **kwargs)  # type: ignore[arg-type]
@@ -182,6 +215,7 @@ class TrajectoryMatchingTrainer(Trainer):
         self.expert_policy = expert_policy
         self.lspi_ridge, self.mu_ridge = lspi_ridge, mu_ridge
         self.lspi_tol, self.lspi_max_iter = lspi_tol, lspi_max_iter
+        self.implicit = implicit
         self.last_run: TrajectoryMatchingRun | None = None
 
     # ------------------------------------------------------------------ hooks
@@ -211,9 +245,14 @@ class TrajectoryMatchingTrainer(Trainer):
         if n_states is None:
             raise ValueError(f"{self.name} needs a tabular problem: set Batch.n_states")
         psi = self.features.to(self.device)
+        if self.implicit or self.implicit is None and n_states * psi.dim > DENSE_LIMIT // 5:
+            psi = tabled(psi)  # d = 4 RBF: psi at every state once, not once per solve
         phi = StateActionFeatures(psi, batch.n_actions)
         xi = make_reward_features(psi, batch.n_actions, self.reward_features)
-        xi_table = reward_feature_table(xi, n_states, batch.n_actions, self.device)
+        xi_table = reward_features_of(
+            psi, n_states, batch.n_actions, self.reward_features, implicit=self.implicit
+        )
+        dual = self.implicit  # the sample-space LSTD (by default: above the limit, d = 4)
         solver: Solver
         if mdp is not None:
             solver = ExactSolver(mdp, xi_table)
@@ -228,6 +267,7 @@ class TrajectoryMatchingTrainer(Trainer):
                 mu_ridge=self.mu_ridge,
                 tol=self.lspi_tol,
                 max_iter=self.lspi_max_iter,
+                dual=dual,
             )
         if self.expert_mu == "oracle":
             if mdp is None or self.expert_policy is None:
@@ -236,7 +276,13 @@ class TrajectoryMatchingTrainer(Trainer):
             mu_e = ExactSolver(mdp, xi_table).feature_expectations(pi_e)
         else:
             mu_e = expert_feature_expectations(
-                batch.expert, phi, xi, batch.gamma, method=self.expert_mu, ridge=self.mu_ridge
+                batch.expert,
+                phi,
+                xi,
+                batch.gamma,
+                method=self.expert_mu,
+                ridge=self.mu_ridge,
+                dual=dual,
             )
         return Problem(solver, xi_table, mu_e, batch)
 
