@@ -799,7 +799,8 @@ class KernelFeatureExpectations:
         return self.system.primal(self.coef)
 
     def _chunks(self, states: Tensor):
-        step = _rows(self.system.n_samples)
+        # a chunk's psi(s) [n, k] and kernel [n, N] both bounded
+        step = _rows(self.system.n_samples + self.phi.psi.dim)
         for i in range(0, len(states), step):
             yield i, self.system.kernel(states[i : i + step])
 
