@@ -170,6 +170,11 @@ class TrainConfig:
         "lfd_torch.envs.reference for its tasks)",
     )
     no_progress: bool = _f(False, "hide the progress bar")
+    memory_budget: float = _f(
+        8.0,
+        "GiB a Garnet run may take by its size estimate (--n-dims, basis, learner); a larger "
+        "estimate is refused before any work",
+    )
 
 
 class UsageError(Exception):
@@ -946,14 +951,51 @@ def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
     )
 
 
-MAX_N_DIMS = 5
-"""The largest Garnet a run builds (d = 5: 100,000 states); larger grids are refused."""
+MAX_N_DIMS = 9
+"""The grid dimension beyond which a size estimate is not made (10^9 states); every Garnet run
+is also held to ``--memory-budget`` by :func:`garnet_cost`."""
+
+RUNTIME_BYTES = 350 * 2**20
+"""Python, torch and the application before the Garnet (measured: about 0.35 GB)."""
+
+SOLVE_SECONDS_PER_STATE = 2e-5
+"""About one exact solve's seconds per state (d = 5, 100,000 states: 1.3 s on 2 CPU cores)."""
+
+STEP_SECONDS_PER_PAIR = 4e-7
+"""About one optimisation step's seconds per state-action pair (linear RCAL at d = 3)."""
+
+
+def garnet_cost(cfg: TrainConfig) -> tuple[float, float]:
+    """A Garnet run's estimated peak memory (bytes) and seconds, from its size alone: the
+    Garnet (``S x A x B`` successors and probabilities, the expert's Q), the score's
+    parameters and their copies (tabular: ``S x A``), an RBF basis tabled once (``S x S/2``),
+    and the exact solves (the expert's, the evaluations, Proj/MWAL/MMP's). An order of
+    magnitude, for refusing a run that cannot fit, not a measurement."""
+    s, a, b = 10**cfg.n_dims, 5, 5
+    garnet = s * a * b * 16 + s * a * 8 * 6
+    k = s if cfg.features == "tabular" else (s // 2 if cfg.features == "rbf" else cfg.n_dims)
+    basis = s * k * 8 if cfg.features == "rbf" else 0
+    params = k * a * 8 * 8
+    solves = 3 + (cfg.solver_iterations + 2 if cfg.algo in TRAJECTORY_MATCHING else 0)
+    seconds = solves * SOLVE_SECONDS_PER_STATE * s
+    if cfg.algo not in ("tree", *TRAJECTORY_MATCHING):  # the gradient steps over the S x A table
+        seconds += (cfg.steps or 300) * s * a * STEP_SECONDS_PER_PAIR
+    return RUNTIME_BYTES + garnet + basis + params, seconds
+
 
 MAX_NETWORK_PARAMETERS = 50_000_000
 """The largest MLP (in parameters) a run builds, about 200 MB of float32 weights."""
 
 MAX_TRANSITIONS = 10**7
 """The most transitions a sampled data set (L x H) may hold."""
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 def check_config(cfg: TrainConfig) -> None:
@@ -970,11 +1012,22 @@ def check_config(cfg: TrainConfig) -> None:
         raise UsageError(f"--lr {cfg.lr}: must be > 0")
     if cfg.patience is not None and cfg.patience < 1:
         raise UsageError(f"--patience {cfg.patience}: must be >= 1 (leave it out: no early stop)")
+    if not (np.isfinite(cfg.memory_budget) and cfg.memory_budget > 0):
+        raise UsageError(f"--memory-budget {cfg.memory_budget}: must be a number of GiB > 0")
     if cfg.env == GARNET_ENV and not 1 <= cfg.n_dims <= MAX_N_DIMS:
         raise UsageError(
-            f"--n-dims {cfg.n_dims}: must be 1 to 5 (N_S = 10^d states; d = 5 is 100,000 "
-            "states, the largest Garnet a run builds)"
+            f"--n-dims {cfg.n_dims}: must be 1 to {MAX_N_DIMS} (N_S = 10^d states; every size "
+            "is also held to --memory-budget)"
         )
+    if cfg.env == GARNET_ENV:
+        need, seconds = garnet_cost(cfg)
+        if need > cfg.memory_budget * 2**30:
+            raise UsageError(
+                f"--n-dims {cfg.n_dims} --features {cfg.features} --algo {cfg.algo}: about "
+                f"{need / 2**30:,.1f} GiB and {_duration(seconds)} by its size estimate, over "
+                f"--memory-budget {cfg.memory_budget:g} GiB; raise --memory-budget if the "
+                "machine has the memory, or choose a smaller --n-dims or the tabular basis"
+            )
     for flag, count, horizon in (
         ("expert", cfg.expert_trajectories, cfg.expert_horizon),
         ("nonexpert", cfg.nonexpert_trajectories, cfg.nonexpert_horizon),

@@ -43,9 +43,12 @@ def test_bad_prior_lines_are_refused(name: str, message: str) -> None:
 
 
 def test_constraints_flag_adds_csi_lines_and_keeps_the_paper_hash() -> None:
-    args = build_parser().parse_args(["--constraints", "state-only,l2:1"])
+    args = build_parser().parse_args(["--preset", "paper-v1", "--constraints", "state-only,l2:1"])
     sweep = sweep_from_args(args)
     assert sweep.algorithms == ALGORITHMS + constrained_lines(("state-only", "l2:1"))
+    # a line the preset has already is not added twice
+    again = sweep_from_args(build_parser().parse_args(["--preset", "paper", "--constraints", "l2"]))
+    assert again.algorithms.count("CSI+state-only") == 1 and "CSI-linear+l2" in again.algorithms
     assert constrained_lines(("state-only",)) == ("CSI+state-only", "CSI-linear+state-only")
     plain = sweep_from_args(build_parser().parse_args(["--preset", "paper-v1"]))
     assert plain.config_hash() == Sweep().config_hash()  # the first paper run's is untouched

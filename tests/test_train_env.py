@@ -7,6 +7,7 @@ bad inputs that must end in one line and exit code 2 with nothing written.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from pathlib import Path
@@ -339,7 +340,10 @@ def test_demo_episodes_keeps_the_first_trajectories(demos: Path, capsys) -> None
         (["--lr", "nan"], r"--lr nan: must be a finite number"),
         (["--gamma", "1.5"], r"--gamma 1.5: must be in \[0, 1\)"),
         (["--device", "bogus"], r"--device bogus: not a torch device"),
-        (["--n-dims", "8"], r"--n-dims 8: must be 1 to 5"),
+        (["--n-dims", "8"], r"--n-dims 8 --features tabular --algo rcal: about [\d,.]+ GiB and"),
+        (["--n-dims", "12"], r"--n-dims 12: must be 1 to 9"),
+        (["--n-dims", "5", "--features", "rbf"], r"over --memory-budget 8 GiB; raise"),
+        (["--memory-budget", "0"], r"--memory-budget 0.0: must be a number of GiB > 0"),
         (["--expert-trajectories", "1e9"], r"invalid int value: '1e9'"),
         (["--expert-trajectories", "1000000000"], r"more than 10,000,000"),
         (["--hidden", "100000,100000", "--score", "mlp"], r"more than 50,000,000"),
@@ -356,6 +360,18 @@ def test_bad_numbers_exit_2_before_any_work(flags, pattern, tmp_path: Path, caps
     err = capsys.readouterr().err
     assert code == 2 and re.search(pattern, err), err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err and not out.exists()
+
+
+def test_the_size_estimate_matches_measured_peaks_at_d4() -> None:
+    """docs/benchmarks.md ("Peak memory at d = 4"): a d=4 tabular run peaks at about 0.4 GB, an
+    RBF one at about 1.0 GB (its 0.4 GB basis table); the estimate is within a factor 2."""
+    tab, _ = train.garnet_cost(train.TrainConfig(n_dims=4, algo="classif"))
+    rbf, _ = train.garnet_cost(train.TrainConfig(n_dims=4, algo="scirl", features="rbf"))
+    assert 0.2e9 < tab < 0.9e9 and 0.5e9 < rbf < 2.0e9
+    big = train.TrainConfig(n_dims=5, features="rbf")
+    with pytest.raises(train.UsageError, match="over --memory-budget"):
+        train.check_config(big)
+    train.check_config(dataclasses.replace(big, memory_budget=64.0))  # the flag raises it
 
 
 @pytest.mark.skipif(__import__("os").geteuid() == 0, reason="root writes anywhere")

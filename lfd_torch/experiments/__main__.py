@@ -145,7 +145,7 @@ def sweep_from_args(args: argparse.Namespace) -> Sweep:
         if not priors:
             raise ValueError("--constraints names nothing")
         base = tuple(values.get("algorithms", ALGORITHMS))
-        values["algorithms"] = base + constrained_lines(priors)
+        values["algorithms"] = base + tuple(x for x in constrained_lines(priors) if x not in base)
     if args.h_grid:
         values["h_grid"] = _ints(args.h_grid, "--h-grid")
     for f in dataclasses.fields(Sweep):

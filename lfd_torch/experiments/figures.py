@@ -210,12 +210,16 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     # the first paper run (docs/figures/paper-v1): each figure draws its own data sets, depth 6
     "paper-v1": {},
-    # a first look in minutes: a few Garnets and data sets, a short grid
+    # a first look in minutes: a few Garnets and data sets, a short grid, shorter optimisations
+    # (the paper preset's choices: shared data, the depth rule, the state-only lines)
     "quick": {
         "n_garnets": 2,
         "n_datasets": 2,
         "h_grid": (5, 20, 50),
         "steps": 100,
         "boost_steps": 30,
+        "shared_data": True,
+        "boost_depth": "auto",
+        "algorithms": ALGORITHMS + ("CSI+state-only", "CSI-linear+state-only"),
     },
 }
