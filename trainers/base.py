@@ -343,19 +343,17 @@ class Trainer:
         """
         run = self._begin(batch, mdp, evaluate)
         if run.optimises:
-            t0 = time.perf_counter()
-            assert run.score is not None
-            self._optimise(
-                run.score,
-                run.params,
-                run.batch,
-                run.mdp,
-                run.evaluate,
-                run.history,
-                self.log_offset,
-            )
-            run.shared_seconds = time.perf_counter() - t0
+            self._loop(run)
         return self._end(run)
+
+    def _loop(self, run: _Run) -> None:
+        """The torch loop of one fit (:meth:`_optimise`), its seconds kept on ``run``."""
+        t0 = time.perf_counter()
+        assert run.score is not None
+        self._optimise(
+            run.score, run.params, run.batch, run.mdp, run.evaluate, run.history, self.log_offset
+        )
+        run.shared_seconds = time.perf_counter() - t0
 
     def _begin(
         self,

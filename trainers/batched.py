@@ -100,18 +100,7 @@ def fit_many(
             results[i] = trainer._end(run)
             continue
         if not _batchable_score(run):  # e.g. a float32 score: the trainer's own loop
-            t0 = time.perf_counter()
-            assert run.score is not None
-            trainer._optimise(
-                run.score,
-                run.params,
-                run.batch,
-                run.mdp,
-                run.evaluate,
-                run.history,
-                trainer.log_offset,
-            )
-            run.shared_seconds = time.perf_counter() - t0
+            trainer._loop(run)
             results[i] = trainer._end(run)
             continue
         groups.setdefault(_group_key(trainer, run), []).append(i)
