@@ -3,6 +3,7 @@
 from lfd_torch.trainers.base import (
     Batch,
     FitResult,
+    GradientTrainer,
     NormalizedSubgradient,
     Trainer,
     seed_everything,
@@ -28,6 +29,7 @@ __all__ = [
     "FitResult",
     "NormalizedSubgradient",
     "Trainer",
+    "GradientTrainer",
     "seed_everything",
     "ClassifTrainer",
     "RCALTrainer",

@@ -1,10 +1,15 @@
-"""The trainer base class: one optimisation loop, many small algorithms (template method).
+"""The trainer base classes: one fit, many small algorithms (template method), as SB3 splits
+``BaseAlgorithm`` from its on- and off-policy loops.
 
-:meth:`Trainer.fit` owns seeding, device, the loop, the optimiser, logging, the progress bar,
-early stopping and keeping the best iterate. An algorithm overrides at most three hooks:
+:class:`Trainer` owns seeding, the device, evaluation, timing and metrics; an algorithm without
+an optimiser (Tree, CSI, Proj, MWAL, MMP) overrides :meth:`Trainer.build_score` and
+:meth:`Trainer.finish`. :class:`GradientTrainer` adds the torch loop: the optimiser, logging, the
+progress bar, early stopping and keeping the best iterate. A gradient learner overrides at most
+three hooks:
 
-- :meth:`Trainer.build_score` -- the score function to optimise (or a fitted nonparametric one);
-- :meth:`Trainer.data_loss` -- the data term, e.g. the large-margin loss on D_CE;
+- :meth:`GradientTrainer.build_score` -- the score function to optimise (or a fitted
+  nonparametric one);
+- :meth:`GradientTrainer.data_loss` -- the data term, e.g. the large-margin loss on D_CE;
 - :meth:`Trainer.finish` -- what to make of the final score function (a reward, for IRL).
 
 Reward constraints (:mod:`lfd_torch.trainers.constraints`) are added to the data term with their
@@ -40,6 +45,7 @@ if TYPE_CHECKING:
 __all__ = [
     "Batch",
     "FitResult",
+    "GradientTrainer",
     "NormalizedSubgradient",
     "Trainer",
     "default_lr",
@@ -145,28 +151,16 @@ class NormalizedSubgradient(torch.optim.Optimizer):
 class Trainer:
     """Base class of every learner. Keyword-only configuration; call :meth:`fit`.
 
+    It owns seeding, the device, the evaluation callback, timing and the final metrics; an
+    algorithm builds its output in :meth:`build_score` and :meth:`finish`. Learners that train
+    a score function by gradient steps derive from :class:`GradientTrainer`, which adds the
+    torch loop; the others (Tree, CSI, Proj, MWAL, MMP) have no optimiser and no steps.
+
     Args:
-        score: the score function to train (a :class:`~lfd_torch.scores.ScoreFunction`); an
-            algorithm may build its own in :meth:`build_score` instead.
-        constraints: ``(constraint, weight)`` pairs added to the data term.
-        steps: optimisation steps (default by score function, :func:`optim_defaults`: 300).
-        optimizer: ``subgradient`` (the authors' normalised schedule; ``lr`` scales it, default
-            3) or ``adam`` (``lr`` default 1e-2). Default by score function: ``adam`` for an
-            MLP Q-network, ``subgradient`` otherwise.
-        batch_size: minibatch size: each step draws this many expert pairs and this many D_R
-            transitions with replacement (:meth:`Batch.sample`). None: full batch. With
-            minibatches the last iterate is kept (a minibatch objective cannot rank iterates).
-        weight_decay: Adam's decoupled weight decay (AdamW); default by score function (see
-            :data:`NEURAL_DEFAULTS`); the subgradient optimiser takes none.
-        margin: the large-margin ``l`` (SPEC: 1).
-        patience: stop when the objective has not improved for this many steps (off: None).
         seed: seeds torch (and the algorithm's own generators).
         device: where tensors live; the model, data and MDP are moved there.
         logger: a :class:`~lfd_torch.logging.RunLogger` (TensorBoard) or None.
         progress: tqdm bar; None shows it only on a TTY.
-        eval_every: call the ``evaluate`` callback every this many steps when the logger
-            writes (the scores are only logged), and at the end in every case.
-        log_every: log the losses every this many steps.
     """
 
     name: ClassVar[str] = "trainer"
@@ -174,87 +168,25 @@ class Trainer:
     def __init__(
         self,
         *,
-        score: ScoreFunction | None = None,
-        constraints: Sequence[tuple[RewardConstraint, ConstraintWeight]] = (),
-        steps: int | None = None,
-        optimizer: OptimizerName | None = None,
-        lr: float | None = None,
-        weight_decay: float | None = None,
-        batch_size: int | None = None,
-        margin: float = 1.0,
-        patience: int | None = None,
         seed: int = 0,
         device: torch.device | str = "cpu",
         logger: RunLogger | None = None,
         progress: bool | None = None,
-        eval_every: int = 50,
-        log_every: int = 10,
     ) -> None:
-        defaults = optim_defaults(score)
-        steps = defaults.steps if steps is None else steps
-        optimizer = defaults.optimizer if optimizer is None else optimizer
-        if weight_decay is None:
-            weight_decay = defaults.weight_decay if optimizer == "adam" else 0.0
-        if not (math.isfinite(weight_decay) and weight_decay >= 0):
-            raise ValueError(f"weight_decay must be finite and >= 0, got {weight_decay}")
-        if weight_decay > 0 and optimizer != "adam":
-            raise ValueError("weight_decay needs optimizer='adam' (the subgradient takes none)")
-        if steps < 0:
-            raise ValueError(f"steps must be >= 0, got {steps}")
-        if optimizer not in ("subgradient", "adam"):
-            raise ValueError(f"optimizer must be 'subgradient' or 'adam', got {optimizer!r}")
-        if batch_size is not None and batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1 (or None: full batch), got {batch_size}")
-        if batch_size is not None and patience is not None:
-            raise ValueError(
-                "patience needs full-batch training (a minibatch objective cannot tell whether "
-                "an iterate improved); pass batch_size=None or patience=None"
-            )
-        for item in constraints:
-            if not (isinstance(item, tuple) and len(item) == 2):
-                raise TypeError("constraints must be (RewardConstraint, weight) pairs")
-            if not (callable(item[1]) or isinstance(item[1], int | float)):
-                raise TypeError(
-                    "a constraint's weight is a number or a schedule weight(step) -> float, "
-                    f"got {type(item[1]).__name__}"
-                )
-        self.score = score
-        self.constraints = list(constraints)
-        self.steps = steps
-        self.optimizer: OptimizerName = optimizer
-        self.lr = lr
-        self.weight_decay = weight_decay
-        self.batch_size = batch_size
-        self.margin = margin
-        self.patience = patience
         self.seed = seed
         self.device = torch.device(device)
         self.logger = logger or RunLogger(None)
         self.progress = progress
-        self.eval_every = eval_every
-        self.log_every = log_every
         self.generator = torch.Generator()
         self.log_offset = 0
 
     def options(self) -> dict[str, Any]:
-        """The base class's options as this trainer resolved them (the optimiser and steps
-        its score function chose), for building a related trainer with :meth:`clone`."""
+        """The base class's options, for building a related trainer with :meth:`clone`."""
         return {
-            "score": self.score,
-            "constraints": list(self.constraints),
-            "steps": self.steps,
-            "optimizer": self.optimizer,
-            "lr": self.lr,
-            "weight_decay": self.weight_decay,
-            "batch_size": self.batch_size,
-            "margin": self.margin,
-            "patience": self.patience,
             "seed": self.seed,
             "device": self.device,
             "logger": self.logger,
             "progress": self.progress,
-            "eval_every": self.eval_every,
-            "log_every": self.log_every,
         }
 
     def clone(self, cls: type[Trainer] | None = None, **changes: Any) -> Trainer:
@@ -265,68 +197,22 @@ class Trainer:
 
     # ------------------------------------------------------------------ hooks
     def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module | None:
-        """Hook 1: the score function to optimise (None: nothing to optimise, e.g. an IRL
-        algorithm that works in :meth:`finish`). Default: a copy of the ``score`` given at init,
-        so that every fit starts from the same initial parameters (fitting twice gives the same
-        result; the trained copy is the result's ``score``)."""
-        if self.score is None:
-            raise ValueError(f"{type(self).__name__} needs a score function: pass score=...")
-        return copy.deepcopy(self.score)
+        """Hook 1: the fitted score function, or None when the algorithm works in
+        :meth:`finish` (an IRL algorithm that solves MDPs). Default: None."""
+        return None
 
     def gradient_steps(self) -> int:
-        """The steps of the base class's torch loop (``steps``); a trainer that optimises in
-        :meth:`build_score` instead (boosting) returns 0."""
-        return self.steps
-
-    def data_loss(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
-        """Hook 2: the data term of the objective (logged as ``loss/margin``)."""
-        raise NotImplementedError(f"{type(self).__name__} must implement data_loss")
+        """The steps of a torch loop after :meth:`build_score`: none here
+        (:class:`GradientTrainer` has one)."""
+        return 0
 
     def finish(self, score: nn.Module | None, batch: Batch, mdp: TabularMDP | None) -> FitResult:
-        """Hook 3: the result. Default: the score function and its greedy policy."""
+        """Hook 2: the result. Default: the score function and its greedy policy."""
         assert score is not None, "the default finish needs a score function"
         policy = greedy_policy_of_score(score, batch.n_states) if batch.n_states else None
         return FitResult(score=score, policy=policy)
 
-    # ------------------------------------------------------------------ the loop
-    def objective(
-        self, score: nn.Module, batch: Batch, mdp: TabularMDP | None, step: int = 0
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """``(total, data term, weighted constraints)`` at optimisation step ``step``; each
-        constraint's weighted penalty is kept in ``self.penalties`` (logged as
-        ``loss/constraint/{name}``). A weight may be a schedule, ``weight(step) -> float``
-        (imitation's ``lambda_updater`` habit)."""
-        data = self.data_loss(score, batch, mdp)
-        constraint = torch.zeros((), dtype=data.dtype, device=data.device)
-        self.penalties: dict[str, Tensor] = {}
-        for name, (c, weight) in zip(self.constraint_names(), self.constraints, strict=True):
-            w = constraint_weight(weight, step)
-            if w != 0:
-                term = w * c.penalty(score, batch, mdp).to(data.dtype)
-                self.penalties[name] = term
-                constraint = constraint + term
-        return data + constraint, data, constraint
-
-    def constraint_names(self) -> list[str]:
-        """Each constraint's tag name: its ``name``, numbered when two share one."""
-        names = [c.name for c, _ in self.constraints]
-        return [n if names.count(n) == 1 else f"{n}_{i}" for i, n in enumerate(names)]
-
-    def penalty_scalars(self) -> dict[str, float]:
-        """``loss/constraint/{name}`` of the last :meth:`objective` call."""
-        return {
-            f"loss/constraint/{k}": float(v.detach())
-            for k, v in getattr(self, "penalties", {}).items()
-        }
-
-    def _make_optimizer(self, params: list[Tensor]) -> torch.optim.Optimizer:
-        lr = default_lr(self.optimizer) if self.lr is None else self.lr
-        if self.optimizer == "adam":
-            if self.weight_decay > 0:
-                return torch.optim.AdamW(params, lr=lr, weight_decay=self.weight_decay)
-            return torch.optim.Adam(params, lr=lr)
-        return NormalizedSubgradient(params, scale=lr)
-
+    # ------------------------------------------------------------------ fit
     def fit(
         self,
         batch: Batch,
@@ -337,9 +223,10 @@ class Trainer:
         """Train on ``batch``; ``mdp`` is the model when the dynamics are known (else None).
 
         ``evaluate(policy) -> {"T": ...}`` scores a greedy policy on the true model (logged as
-        ``eval/...``); the learner never sees what it uses. Keeps the iterate of the smallest
-        objective (the authors keep the smallest subgradient norm; the best objective reaches a
-        loss at least as low, which is what SPEC section 7 asks of an optimiser).
+        ``eval/...``); the learner never sees what it uses. A :class:`GradientTrainer` keeps the
+        iterate of the smallest objective (the authors keep the smallest subgradient norm; the
+        best objective reaches a loss at least as low, which is what SPEC section 7 asks of an
+        optimiser).
         """
         run = self._begin(batch, mdp, evaluate)
         if run.optimises:
@@ -347,13 +234,7 @@ class Trainer:
         return self._end(run)
 
     def _loop(self, run: _Run) -> None:
-        """The torch loop of one fit (:meth:`_optimise`), its seconds kept on ``run``."""
-        t0 = time.perf_counter()
-        assert run.score is not None
-        self._optimise(
-            run.score, run.params, run.batch, run.mdp, run.evaluate, run.history, self.log_offset
-        )
-        run.shared_seconds = time.perf_counter() - t0
+        """The torch loop of one fit: none here (:class:`GradientTrainer` has one)."""
 
     def _begin(
         self,
@@ -419,6 +300,178 @@ class Trainer:
                 self._eval_seconds += time.perf_counter() - t0
 
         return timed
+
+
+class GradientTrainer(Trainer):
+    """A learner whose score function is trained by gradient steps: the torch loop, the
+    optimiser, logging, the progress bar, early stopping and the best iterate. An algorithm
+    overrides at most :meth:`build_score`, :meth:`data_loss` and :meth:`finish`.
+
+    Args:
+        score: the score function to train (a :class:`~lfd_torch.scores.ScoreFunction`); an
+            algorithm may build its own in :meth:`build_score` instead.
+        constraints: ``(constraint, weight)`` pairs added to the data term.
+        steps: optimisation steps (default by score function, :func:`optim_defaults`: 300).
+        optimizer: ``subgradient`` (the authors' normalised schedule; ``lr`` scales it, default
+            3) or ``adam`` (``lr`` default 1e-2). Default by score function: ``adam`` for an
+            MLP Q-network, ``subgradient`` otherwise.
+        batch_size: minibatch size: each step draws this many expert pairs and this many D_R
+            transitions with replacement (:meth:`Batch.sample`). None: full batch. With
+            minibatches the last iterate is kept (a minibatch objective cannot rank iterates).
+        weight_decay: Adam's decoupled weight decay (AdamW); default by score function (see
+            :data:`NEURAL_DEFAULTS`); the subgradient optimiser takes none.
+        margin: the large-margin ``l`` (SPEC: 1).
+        patience: stop when the objective has not improved for this many steps (off: None).
+        eval_every: call the ``evaluate`` callback every this many steps when the logger
+            writes (the scores are only logged), and at the end in every case.
+        log_every: log the losses every this many steps.
+        **kwargs: the :class:`Trainer` options (seed, device, logger, progress).
+    """
+
+    name: ClassVar[str] = "gradient-trainer"
+
+    def __init__(
+        self,
+        *,
+        score: ScoreFunction | None = None,
+        constraints: Sequence[tuple[RewardConstraint, ConstraintWeight]] = (),
+        steps: int | None = None,
+        optimizer: OptimizerName | None = None,
+        lr: float | None = None,
+        weight_decay: float | None = None,
+        batch_size: int | None = None,
+        margin: float = 1.0,
+        patience: int | None = None,
+        eval_every: int = 50,
+        log_every: int = 10,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(**kwargs)
+        defaults = optim_defaults(score)
+        steps = defaults.steps if steps is None else steps
+        optimizer = defaults.optimizer if optimizer is None else optimizer
+        if weight_decay is None:
+            weight_decay = defaults.weight_decay if optimizer == "adam" else 0.0
+        if not (math.isfinite(weight_decay) and weight_decay >= 0):
+            raise ValueError(f"weight_decay must be finite and >= 0, got {weight_decay}")
+        if weight_decay > 0 and optimizer != "adam":
+            raise ValueError("weight_decay needs optimizer='adam' (the subgradient takes none)")
+        if steps < 0:
+            raise ValueError(f"steps must be >= 0, got {steps}")
+        if optimizer not in ("subgradient", "adam"):
+            raise ValueError(f"optimizer must be 'subgradient' or 'adam', got {optimizer!r}")
+        if batch_size is not None and batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1 (or None: full batch), got {batch_size}")
+        if batch_size is not None and patience is not None:
+            raise ValueError(
+                "patience needs full-batch training (a minibatch objective cannot tell whether "
+                "an iterate improved); pass batch_size=None or patience=None"
+            )
+        for item in constraints:
+            if not (isinstance(item, tuple) and len(item) == 2):
+                raise TypeError("constraints must be (RewardConstraint, weight) pairs")
+            if not (callable(item[1]) or isinstance(item[1], int | float)):
+                raise TypeError(
+                    "a constraint's weight is a number or a schedule weight(step) -> float, "
+                    f"got {type(item[1]).__name__}"
+                )
+        self.score = score
+        self.constraints = list(constraints)
+        self.steps = steps
+        self.optimizer: OptimizerName = optimizer
+        self.lr = lr
+        self.weight_decay = weight_decay
+        self.batch_size = batch_size
+        self.margin = margin
+        self.patience = patience
+        self.eval_every = eval_every
+        self.log_every = log_every
+
+    def options(self) -> dict[str, Any]:
+        """The base class's options as this trainer resolved them (the optimiser and steps
+        its score function chose), for building a related trainer with :meth:`clone`."""
+        return {
+            **super().options(),
+            "score": self.score,
+            "constraints": list(self.constraints),
+            "steps": self.steps,
+            "optimizer": self.optimizer,
+            "lr": self.lr,
+            "weight_decay": self.weight_decay,
+            "batch_size": self.batch_size,
+            "margin": self.margin,
+            "patience": self.patience,
+            "eval_every": self.eval_every,
+            "log_every": self.log_every,
+        }
+
+    # ------------------------------------------------------------------ hooks
+    def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module | None:
+        """Hook 1: the score function to optimise (None: nothing to optimise, e.g. an IRL
+        algorithm that works in :meth:`finish`). Default: a copy of the ``score`` given at init,
+        so that every fit starts from the same initial parameters (fitting twice gives the same
+        result; the trained copy is the result's ``score``)."""
+        if self.score is None:
+            raise ValueError(f"{type(self).__name__} needs a score function: pass score=...")
+        return copy.deepcopy(self.score)
+
+    def gradient_steps(self) -> int:
+        """The steps of the torch loop (``steps``); a trainer that optimises in
+        :meth:`build_score` instead (boosting) returns 0."""
+        return self.steps
+
+    def data_loss(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
+        """Hook 2: the data term of the objective (logged as ``loss/margin``); the result is
+        :meth:`Trainer.finish`'s (hook 3)."""
+        raise NotImplementedError(f"{type(self).__name__} must implement data_loss")
+
+    # ------------------------------------------------------------------ the loop
+    def objective(
+        self, score: nn.Module, batch: Batch, mdp: TabularMDP | None, step: int = 0
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``(total, data term, weighted constraints)`` at optimisation step ``step``; each
+        constraint's weighted penalty is kept in ``self.penalties`` (logged as
+        ``loss/constraint/{name}``). A weight may be a schedule, ``weight(step) -> float``
+        (imitation's ``lambda_updater`` habit)."""
+        data = self.data_loss(score, batch, mdp)
+        constraint = torch.zeros((), dtype=data.dtype, device=data.device)
+        self.penalties: dict[str, Tensor] = {}
+        for name, (c, weight) in zip(self.constraint_names(), self.constraints, strict=True):
+            w = constraint_weight(weight, step)
+            if w != 0:
+                term = w * c.penalty(score, batch, mdp).to(data.dtype)
+                self.penalties[name] = term
+                constraint = constraint + term
+        return data + constraint, data, constraint
+
+    def constraint_names(self) -> list[str]:
+        """Each constraint's tag name: its ``name``, numbered when two share one."""
+        names = [c.name for c, _ in self.constraints]
+        return [n if names.count(n) == 1 else f"{n}_{i}" for i, n in enumerate(names)]
+
+    def penalty_scalars(self) -> dict[str, float]:
+        """``loss/constraint/{name}`` of the last :meth:`objective` call."""
+        return {
+            f"loss/constraint/{k}": float(v.detach())
+            for k, v in getattr(self, "penalties", {}).items()
+        }
+
+    def _make_optimizer(self, params: list[Tensor]) -> torch.optim.Optimizer:
+        lr = default_lr(self.optimizer) if self.lr is None else self.lr
+        if self.optimizer == "adam":
+            if self.weight_decay > 0:
+                return torch.optim.AdamW(params, lr=lr, weight_decay=self.weight_decay)
+            return torch.optim.Adam(params, lr=lr)
+        return NormalizedSubgradient(params, scale=lr)
+
+    def _loop(self, run: _Run) -> None:
+        """The torch loop of one fit (:meth:`_optimise`), its seconds kept on ``run``."""
+        t0 = time.perf_counter()
+        assert run.score is not None
+        self._optimise(
+            run.score, run.params, run.batch, run.mdp, run.evaluate, run.history, self.log_offset
+        )
+        run.shared_seconds = time.perf_counter() - t0
 
     def _optimise(
         self,

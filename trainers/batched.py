@@ -36,7 +36,7 @@ from lfd_torch.data import Batch
 from lfd_torch.features import TabularFeatures
 from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.scores import LinearScore
-from lfd_torch.trainers.base import FitResult, Trainer, _Run, default_lr
+from lfd_torch.trainers.base import FitResult, GradientTrainer, Trainer, _Run, default_lr
 from lfd_torch.trainers.classif import ClassifTrainer
 from lfd_torch.trainers.constraints import L1Sparsity, L2Reward, StateOnlyReward
 from lfd_torch.trainers.rcal import RCALTrainer
@@ -54,6 +54,7 @@ def batchable(trainer: Trainer) -> bool:
     """Whether :func:`fit_many` can run ``trainer``'s loop batched (else it calls ``fit``)."""
     if type(trainer) not in (ClassifTrainer, RCALTrainer, SCIRLTrainer):
         return False  # a subclass may change any hook
+    assert isinstance(trainer, GradientTrainer)
     if trainer.optimizer != "subgradient" or trainer.batch_size is not None:
         return False
     if trainer.patience is not None or trainer.logger.enabled:
@@ -90,10 +91,13 @@ def fit_many(
     results: list[FitResult | None] = [None] * n
     runs: dict[int, _Run] = {}
     groups: dict[Any, list[int]] = {}
+    gradient: dict[int, GradientTrainer] = {}
     for i, (trainer, batch) in enumerate(zip(trainers, batches, strict=True)):
         if not batchable(trainer) or batch.n_states is None:
             results[i] = trainer.fit(batch, mdp=mdps[i], evaluate=evaluates[i])
             continue
+        assert isinstance(trainer, GradientTrainer)  # batchable: Classif, RCAL or SCIRL
+        gradient[i] = trainer
         run = trainer._begin(batch, mdps[i], evaluates[i])
         runs[i] = run
         if not run.optimises:
@@ -106,7 +110,7 @@ def fit_many(
         groups.setdefault(_group_key(trainer, run), []).append(i)
     for members in groups.values():
         start = time.perf_counter()
-        program = _Program([trainers[i] for i in members], [runs[i] for i in members])
+        program = _Program([gradient[i] for i in members], [runs[i] for i in members])
         program.run()
         share = (time.perf_counter() - start) / len(members)
         for i in members:
@@ -131,12 +135,12 @@ def _tie_split(values: Tensor, top: Tensor, keepdim: bool = False) -> Tensor:
     return mask / mask.sum(-1, keepdim=True)
 
 
-def _group_key(trainer: Trainer, run: _Run) -> tuple[Any, ...]:
+def _group_key(trainer: GradientTrainer, run: _Run) -> tuple[Any, ...]:
     """Fits that can share a program: same class, loop settings, problem sizes, model and
     (for linear scores) basis object."""
     batch = run.batch
     weights = tuple(
-        (type(c).__name__, float(w))  # type: ignore[arg-type]
+        (type(c).__name__, float(w))  # type: ignore[arg-type]  # batchable: constant weights
         for c, w in trainer.constraints
     )
     basis = None
@@ -180,7 +184,7 @@ def _batchable_score(run: _Run) -> bool:
 class _Program:
     """The batched torch loop of one group (see the module docstring)."""
 
-    def __init__(self, trainers: list[Trainer], runs: list[_Run]) -> None:
+    def __init__(self, trainers: list[GradientTrainer], runs: list[_Run]) -> None:
         self.trainers, self.runs = trainers, runs
         first, run0 = trainers[0], runs[0]
         assert run0.batch.n_states is not None  # fit_many batches tabular problems only

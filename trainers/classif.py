@@ -11,12 +11,12 @@ from torch import Tensor, nn
 
 from lfd_torch.losses import large_margin
 from lfd_torch.mdp import TabularMDP
-from lfd_torch.trainers.base import Batch, Trainer
+from lfd_torch.trainers.base import Batch, GradientTrainer
 
 __all__ = ["ClassifTrainer"]
 
 
-class ClassifTrainer(Trainer):
+class ClassifTrainer(GradientTrainer):
     """Large-margin classification of the expert's actions by a score function."""
 
     name = "classif"

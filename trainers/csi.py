@@ -168,7 +168,7 @@ class CSITrainer(Trainer):
         step1: FitResult | None = None,
         **kwargs: object,
     ) -> None:
-        super().__init__(steps=0, **kwargs)  # type: ignore[arg-type]
+        super().__init__(**kwargs)  # type: ignore[arg-type]
         if isinstance(head, str) and head not in ("exact", "ridge", "tree", "mlp"):
             raise ValueError(f"head must be exact, ridge, tree or mlp, got {head!r}")
         if isinstance(head, str) and head != "exact" and features is None:

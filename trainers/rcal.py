@@ -24,7 +24,7 @@ from lfd_torch.trainers.base import (
     Batch,
     ConstraintWeight,
     FitResult,
-    Trainer,
+    GradientTrainer,
     _improves,
     constraint_weight,
 )
@@ -332,7 +332,7 @@ class BoostedRCALTrainer(ClassifTrainer):
         own = (
             not self.reference
             and type(self).data_loss is ClassifTrainer.data_loss
-            and type(self).objective is Trainer.objective
+            and type(self).objective is GradientTrainer.objective
             and len(self.constraints) == 1
             and type(self.constraints[0][0]) is L1Sparsity
             and (mdp is None or not mdp.batch_shape)

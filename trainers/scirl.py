@@ -27,7 +27,7 @@ from lfd_torch.losses import large_margin
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import ScoreFunction, greedy_policy_of_score
 from lfd_torch.solvers import RewardFeatureTable
-from lfd_torch.trainers.base import Batch, FitResult, Trainer
+from lfd_torch.trainers.base import Batch, FitResult, GradientTrainer
 
 __all__ = ["SCIRLTrainer", "SCIRLScore"]
 
@@ -91,7 +91,7 @@ class SCIRLScore(ScoreFunction):
         return self.mu(states).to(torch.float64) @ self.theta
 
 
-class SCIRLTrainer(Trainer):
+class SCIRLTrainer(GradientTrainer):
     """SCIRL over the run's basis.
 
     Args:

@@ -195,7 +195,7 @@ class TrajectoryMatchingTrainer(Trainer):
         implicit: bool | None = None,
         **kwargs: object,
     ) -> None:
-        super().__init__(steps=0, **kwargs)  # type: ignore[arg-type]
+        super().__init__(**kwargs)  # type: ignore[arg-type]
         if n_iterations < 1:
             raise ValueError(f"n_iterations must be >= 1, got {n_iterations}")
         if reward_features not in ("state", "state-action"):

@@ -106,7 +106,7 @@ class TreeTrainer(Trainer):
     def __init__(
         self, *, features: StateFeatures, tree_kwargs: dict | None = None, **kwargs: object
     ) -> None:
-        super().__init__(steps=0, **kwargs)  # type: ignore[arg-type]
+        super().__init__(**kwargs)  # type: ignore[arg-type]
         self.features = features
         self.tree_kwargs = dict(tree_kwargs or {})
 
