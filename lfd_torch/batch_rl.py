@@ -46,6 +46,7 @@ __all__ = [
     "lstdq",
     "lspi",
     "DENSE_LIMIT",
+    "DENSE_KERNEL_MAX_STATES",
     "use_dual",
     "KernelSystem",
     "KernelFeatureExpectations",
@@ -59,6 +60,10 @@ __all__ = [
 # in the sample space, :class:`KernelSystem`: the same estimates up to rounding, in memory of the
 # size of the data.
 DENSE_LIMIT = 33_554_432
+
+DENSE_KERNEL_MAX_STATES = 4096
+"""The largest model whose exact feature expectations use the dense ``S x S`` kernel (one LU
+factorisation for all features); above it they are iterative over the sparse table."""
 
 
 def use_dual(phi: StateActionFeatures, dual: bool | None = None) -> bool:
@@ -415,7 +420,7 @@ def exact_feature_values(
     pi = policy.to(torch.float64)
     xi_pi = torch.einsum("sa,sak->sk", pi, xi_table)  # [S, k]
     g = float(mdp.gamma)
-    if s <= 4096:
+    if s <= DENSE_KERNEL_MAX_STATES:
         p = mdp.dense_transitions() if dense is None else dense
         p_pi = torch.einsum("sa,sat->st", pi, p)
         eye = torch.eye(s, dtype=torch.float64, device=p_pi.device)
@@ -501,7 +506,7 @@ def exact_mean_feature_values(
         raise ValueError("exact feature expectations take one MDP; loop over the batch")
     s = mdp.n_states
     iterative = resolve_method(mdp) == "richardson"
-    if s > 4096 and not iterative:
+    if s > DENSE_KERNEL_MAX_STATES and not iterative:
         return exact_feature_values(mdp, policy, xi_table, dense=dense).mean(0)
     pi = policy.to(torch.float64)
     xi_pi = torch.einsum("sa,sak->sk", pi, xi_table.to(torch.float64))  # [S, k]
@@ -525,7 +530,7 @@ def occupancy(mdp: TabularMDP, policy: Tensor, *, dense: Tensor | None = None) -
         raise ValueError("exact feature expectations take one MDP; loop over the batch")
     s = mdp.n_states
     pi = policy.to(torch.float64)
-    if s > 4096 or resolve_method(mdp) == "richardson":
+    if s > DENSE_KERNEL_MAX_STATES or resolve_method(mdp) == "richardson":
         return _adjoint_occupancy(mdp, pi)
     p = mdp.dense_transitions() if dense is None else dense
     p_pi = torch.einsum("sa,sat->st", pi, p)
@@ -541,7 +546,7 @@ def exact_feature_expectations(
     for an unbatched model: ``xi_table`` is ``[S, A, k]``, the result ``[S, A, k]``."""
     v = exact_feature_values(mdp, policy, xi_table, dense=dense)
     g = float(mdp.gamma)
-    if dense is not None or mdp.n_states <= 4096:
+    if dense is not None or mdp.n_states <= DENSE_KERNEL_MAX_STATES:
         p = mdp.dense_transitions() if dense is None else dense
         return xi_table.to(torch.float64) + g * torch.einsum("sat,tk->sak", p, v)
     # mu(s, a) = xi(s, a) + gamma E_{s'}[V(s')] for every feature: expect() works on [k, S]

@@ -22,6 +22,7 @@ import torch
 from torch import Tensor
 
 from lfd_torch.batch_rl import (
+    DENSE_KERNEL_MAX_STATES,
     DENSE_LIMIT,
     KernelSystem,
     LSPIResult,
@@ -221,7 +222,9 @@ class ExactSolver:
 
     @property
     def _dense(self) -> Tensor | None:
-        dense_mu = self.n_states <= 4096 and resolve_method(self.mdp) != "richardson"
+        dense_mu = (
+            self.n_states <= DENSE_KERNEL_MAX_STATES and resolve_method(self.mdp) != "richardson"
+        )
         if self._dense_kernel is None and dense_mu:
             self._dense_kernel = self.mdp.dense_transitions()
         return self._dense_kernel
