@@ -393,3 +393,23 @@ def test_a_full_disk_is_one_line_and_leaves_nothing(tmp_path: Path, capsys, monk
     err = capsys.readouterr().err
     assert rc == 2 and "No space left on device" in err and len(err.strip().splitlines()) == 1
     assert list(tmp_path.iterdir()) == []
+
+
+def test_help_and_a_bad_flag_are_answered_without_importing_torch() -> None:
+    """``python -m lfd_torch.train --help`` parses with lfd_torch.config alone (fast)."""
+    import subprocess
+    import sys
+
+    probe = (
+        "import runpy, sys\n"
+        "sys.argv = ['lfd_torch.train', '{flag}']\n"
+        "try:\n"
+        "    runpy.run_module('lfd_torch.train', run_name='__main__')\n"
+        "except SystemExit as e:\n"
+        "    print('exit', e.code, 'torch' in sys.modules)\n"
+    )
+    for flag, code in (("--help", 0), ("--gam", 2)):
+        done = subprocess.run(
+            [sys.executable, "-c", probe.format(flag=flag)], capture_output=True, text=True
+        )
+        assert done.stdout.strip().splitlines()[-1] == f"exit {code} False", done.stderr

@@ -1,0 +1,225 @@
+"""The command line of ``python -m lfd_torch.train``: :class:`TrainConfig` (every field a flag)
+and its parser. It imports neither torch nor numpy, so that ``--help`` and a misspelt flag are
+answered at once; :mod:`lfd_torch.train` re-exports everything here."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, NoReturn
+
+__all__ = [
+    "GARNET_ENV",
+    "ALGOS",
+    "TRAJECTORY_MATCHING",
+    "TrainConfig",
+    "UsageError",
+    "build_parser",
+    "parse_config",
+]
+
+GARNET_ENV = "lfd/Garnet-v0"
+ALGOS = ("classif", "tree", "rcal", "csi", "scirl", "proj", "mwal", "mmp")
+TRAJECTORY_MATCHING = ("proj", "mwal", "mmp")
+
+
+def _f(default: Any, help: str, **extra: Any) -> Any:
+    """A config field with its CLI help (and optional ``choices``)."""
+    return field(default=default, metadata={"help": help, **extra})
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on; every field is a flag (``n_dims`` -> ``--n-dims``)."""
+
+    algo: str = _f("rcal", "learner", choices=ALGOS)
+    env: str = _f(GARNET_ENV, "Gymnasium env id (another id needs --demos)")
+    env_kwargs: str = _f(
+        "", "JSON keyword arguments of gym.make for --env, e.g. '{\"is_slippery\": false}'"
+    )
+    n_dims: int = _f(2, "Garnet grid dimension d (N_S = 10^d)")
+    garnet_seed: int = _f(0, "seed naming the Garnet MDP")
+    gamma: float = _f(0.9, "discount (SPEC decision: 0.9)")
+    features: str = _f(
+        "tabular", "state basis (coords: raw coordinates)", choices=("tabular", "rbf", "coords")
+    )
+    score: str = _f(
+        "linear",
+        "score function (boosted: RCAL's regression-tree ensemble)",
+        choices=("linear", "mlp", "boosted"),
+    )
+    hidden: str = _f("64,64", "MLP hidden widths, comma separated")
+    known_dynamics: bool = _f(True, "the learner sees the model (else only samples D_NE)")
+    normalize_obs: bool = _f(
+        False, "standardise vector observations with D_R's mean and std (continuous envs)"
+    )
+    expert_trajectories: int = _f(5, "L_E: expert trajectories")
+    expert_horizon: int = _f(50, "H_E: transitions per expert trajectory")
+    nonexpert_trajectories: int = _f(200, "L_NE: random-policy trajectories")
+    nonexpert_horizon: int = _f(5, "H_NE: transitions per random trajectory")
+    lam: float = _f(0.1, "RCAL's lambda on mean |J*Q|")
+    constraint: list[str] = field(
+        default_factory=list,
+        metadata={
+            "help": "a reward prior added to RCAL (and CSI's RCAL step) as NAME[:WEIGHT], "
+            "repeatable: l1 (RCAL's own: l1:W is --lam W), state-only (weight 10 when left "
+            "out), l2 (1), or module:Class for a RewardConstraint of your own (1)"
+        },
+    )
+    csi_score: str = _f("rcal", "CSI step 1: the score learner", choices=("classif", "rcal"))
+    csi_head: str | None = _f(
+        None,
+        "CSI step 2 (default: exact with known dynamics, else ridge)",
+        choices=("exact", "ridge", "tree", "mlp"),
+    )
+    csi_heuristic: bool = _f(True, "CSI: add the authors' samples for non-expert actions")
+    mu: str = _f("lstd", "SCIRL's expert feature expectations", choices=("lstd", "mc"))
+    reward_features: str = _f(
+        "state",
+        "reward features xi of SCIRL and trajectory matching",
+        choices=("state", "state-action"),
+    )
+    boost_depth: int = _f(6, "max depth of each regression tree of boosted RCAL")
+    solver_iterations: int = _f(10, "MDP solves of Proj, MWAL and MMP (paper: 10)")
+    lspi_ridge: float = _f(1e-2, "ridge of LSPI, the solver of Proj/MWAL/MMP without the model")
+    steps: int | None = _f(
+        None, "optimisation steps (default: 300, for linear and --score mlp alike)"
+    )
+    optimizer: str | None = _f(
+        None,
+        "optimiser (default: subgradient, the authors' normalised schedule, for linear scores; "
+        "adam for --score mlp)",
+        choices=("subgradient", "adam"),
+    )
+    lr: float | None = _f(None, "step scale (subgradient: 3) or learning rate (adam: 1e-2)")
+    weight_decay: float | None = _f(
+        None, "Adam's decoupled weight decay (default: 1.0 for --score mlp, none for linear)"
+    )
+    batch_size: int | None = _f(
+        None,
+        "minibatch size for gradient learners: each step draws this many expert pairs and D_R "
+        "transitions (default: full batch)",
+    )
+    patience: int | None = _f(None, "early stopping after this many steps without progress")
+    seed: int = _f(0, "seed of the data sets and of training")
+    device: str = _f("cpu", "torch device (cpu, cuda, cuda:1, ...)")
+    out: str | None = _f(None, "run directory (default runs/{env}__{algo}__{seed}__{time})")
+    force: bool = _f(False, "replace --out if it exists (once the new run is complete)")
+    logdir: str | None = _f(None, "TensorBoard directory (default: the run directory)")
+    demos: str | None = _f(
+        None,
+        "expert demonstrations D_E: a Transitions .npz file, or a local Minari dataset id/path",
+    )
+    demo_episodes: int | None = _f(
+        None, "keep the first N trajectories of --demos (by trajectory id; default: all)"
+    )
+    nonexpert_demos: str | None = _f(
+        None,
+        "non-expert transitions D_NE (.npz or Minari) instead of sampling --nonexpert-trajectories "
+        "random-policy episodes",
+    )
+    transfer_seed: int | None = _f(
+        None,
+        "also score the output on the Garnet of this seed's dynamics with the source reward "
+        "(reward transfer; an IRL reward is re-optimised there, an IL policy used as it is)",
+    )
+    transfer_gamma: float | None = _f(
+        None, "also score the output on the source dynamics with this discount (reward transfer)"
+    )
+    reoptimise: bool | None = _f(
+        None,
+        "re-optimise a learned reward with stable-baselines3's DQN on the env and report the "
+        "agent's true return (default: on for CSI on an env without a model; the rl extra)",
+    )
+    rl_steps: int | None = _f(
+        None, "DQN's environment steps for --reoptimise (default: rl-zoo3's for the task)"
+    )
+    eval_episodes: int = _f(20, "rollouts to score a policy when the env has no model")
+    eval_seed: int | None = _f(
+        None, "reset seed of the first evaluation episode (default: 1,000,000 + --seed)"
+    )
+    expert_return: float | None = _f(
+        None,
+        "the expert's mean return, for the normalised score (default: the reference table of "
+        "lfd_torch.envs.reference for its tasks)",
+    )
+    no_progress: bool = _f(False, "hide the progress bar")
+    memory_budget: float = _f(
+        8.0,
+        "GiB a Garnet run may take by its size estimate (--n-dims, basis, learner); a larger "
+        "estimate is refused before any work",
+    )
+
+
+class UsageError(Exception):
+    """A bad flag or file: reported in one line, exit code 2."""
+
+
+class _DefaultsOnce(argparse.ArgumentDefaultsHelpFormatter):
+    """Adds ``(default: X)`` to a flag's help unless the help already states its default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if "default" in text or default is None or default is False or default == "":
+            return text
+        return super()._get_help_string(action) or text
+
+
+class _Parser(argparse.ArgumentParser):
+    """One-line errors with a "did you mean" for misspelt flags and choices (exit code 2)."""
+
+    def error(self, message: str) -> NoReturn:
+        import difflib
+        import re
+
+        flags = [s for a in self._actions for s in a.option_strings if s.startswith("--")]
+        unknown = re.match(r"unrecognized arguments: (.*)", message)
+        if unknown:
+            hints = []
+            for word in unknown.group(1).split():
+                if word.startswith("-"):
+                    close = difflib.get_close_matches(word.split("=")[0], flags, n=1, cutoff=0.6)
+                    hints.append(f"{word} (did you mean {close[0]}?)" if close else word)
+            message = "unknown flag " + ", ".join(hints or [unknown.group(1)])
+        choice = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+        if choice:
+            options = re.findall(r"'?([\w.-]+)'?", choice.group(2))
+            close = difflib.get_close_matches(choice.group(1), options, n=1, cutoff=0.5)
+            if close:
+                message += f"; did you mean {close[0]}?"
+        self.exit(2, f"error: {message} (python -m lfd_torch.train --help lists the flags)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="python -m lfd_torch.train",
+        description="Train an imitation learner on a Garnet (or your own demonstrations).",
+        formatter_class=_DefaultsOnce,
+        allow_abbrev=False,  # --gam must not silently mean --gamma
+    )
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        kwargs: dict[str, Any] = {"help": f.metadata["help"], "default": f.default}
+        if f.type in ("bool", "bool | None") and f.name not in ("no_progress", "force"):
+            kwargs["action"] = argparse.BooleanOptionalAction
+        elif f.name in ("no_progress", "force"):
+            kwargs["action"] = "store_true"
+        elif f.name == "constraint":
+            kwargs.update(action="append", default=None, metavar="NAME[:WEIGHT]")
+        else:
+            kwargs["type"] = {"int": int, "float": float, "str": str}.get(
+                str(f.type).split(" | ")[0], str
+            )
+            if "choices" in f.metadata:
+                kwargs["choices"] = f.metadata["choices"]
+        parser.add_argument(flag, dest=f.name, **kwargs)
+    return parser
+
+
+def parse_config(argv: Sequence[str] | None = None) -> TrainConfig:
+    values = vars(build_parser().parse_args(argv))
+    values["constraint"] = values["constraint"] or []
+    return TrainConfig(**values)
