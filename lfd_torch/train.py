@@ -770,6 +770,9 @@ RUNTIME_BYTES = 350 * 2**20
 SOLVE_SECONDS_PER_STATE = 2e-5
 """About one exact solve's seconds per state (d = 5, 100,000 states: 1.3 s on 2 CPU cores)."""
 
+LONG_RUN_SECONDS = 60.0
+"""A Garnet run estimated to take longer prints its estimate on stderr before it starts."""
+
 STEP_SECONDS_PER_PAIR = 4e-7
 """About one optimisation step's seconds per state-action pair (linear RCAL at d = 3)."""
 
@@ -836,6 +839,12 @@ def check_config(cfg: TrainConfig) -> None:
                 f"{need / 2**30:,.1f} GiB and {_duration(seconds)} by its size estimate, over "
                 f"--memory-budget {cfg.memory_budget:g} GiB; raise --memory-budget if the "
                 "machine has the memory, or choose a smaller --n-dims or the tabular basis"
+            )
+        if seconds > LONG_RUN_SECONDS:  # within the budget but long: say so before starting
+            print(
+                f"note: --n-dims {cfg.n_dims} --features {cfg.features} --algo {cfg.algo}: about "
+                f"{need / 2**30:,.1f} GiB and {_duration(seconds)} by its size estimate",
+                file=sys.stderr,
             )
     for flag, count, horizon in (
         ("expert", cfg.expert_trajectories, cfg.expert_horizon),

@@ -374,6 +374,14 @@ def test_the_size_estimate_matches_measured_peaks_at_d4() -> None:
     train.check_config(dataclasses.replace(big, memory_budget=64.0))  # the flag raises it
 
 
+def test_a_long_run_within_the_budget_states_its_estimate(capsys) -> None:
+    train.check_config(train.TrainConfig(n_dims=6))  # about 1.2 GiB and 11 min: allowed
+    err = capsys.readouterr().err
+    assert err.startswith("note: --n-dims 6 --features tabular --algo rcal: about 1.2 GiB and 11")
+    train.check_config(train.TrainConfig(n_dims=2))
+    assert capsys.readouterr().err == ""
+
+
 @pytest.mark.skipif(__import__("os").geteuid() == 0, reason="root writes anywhere")
 def test_a_read_only_out_is_one_line(tmp_path: Path, capsys) -> None:
     locked = tmp_path / "locked"
