@@ -662,9 +662,7 @@ def sample_env(
             if terminated or truncated:
                 break
     arrays = {k: np.asarray(v, dtype=bool if k in FLAG_FIELDS else None) for k, v in cols.items()}
-    return Transitions.from_numpy(**arrays).validate(
-        n_actions=int(act_space.n)
-    )
+    return Transitions.from_numpy(**arrays).validate(n_actions=int(act_space.n))
 
 
 def _observation_encoder(space: gymnasium.Space[Any]) -> Callable[[Any], Any]:

@@ -62,11 +62,15 @@ CONSTRAINT_WEIGHTS = {"l1": 0.1, "state-only": 10.0, "l2": 1.0}
 """The weight of a ``--constraint NAME`` given without one (a user's class: 1)."""
 
 
-def parse_constraints(cfg: TrainConfig, problem: Problem | None = None) -> list[tuple[Any, float]]:
+def parse_constraints(
+    cfg: TrainConfig, problem: Problem | None = None, *, build: bool = True
+) -> list[tuple[Any, float]]:
     """``--constraint`` as ``(RewardConstraint, weight)`` pairs for RCAL's ``extra_constraints``
     (``l1`` is RCAL's own term: it sets ``lam`` instead, see :func:`rcal_lam`). A user's
     ``module:Class`` is built by ``Class.from_problem(problem)`` when it has that classmethod
-    (a constraint that needs the grid's coordinates, say), else by ``Class()``."""
+    (a constraint that needs the grid's coordinates, say), else by ``Class()``. ``build=False``
+    checks names, weights and classes without building (a sweep's arguments, before any
+    problem exists): the pairs then hold the classes."""
     import importlib
     import math
 
@@ -95,6 +99,9 @@ def parse_constraints(cfg: TrainConfig, problem: Problem | None = None) -> list[
             raise UsageError(f"--constraint {text}: cannot import {name} ({err})") from None
         if not (isinstance(cls, type) and issubclass(cls, RewardConstraint)):
             raise UsageError(f"--constraint {text}: {name} is not a RewardConstraint subclass")
+        if not build:
+            out.append((cls, weight))
+            continue
         try:
             made = cls.from_problem(problem) if hasattr(cls, "from_problem") else cls()
         except Exception as err:  # a user's constructor: report it in one line
@@ -409,6 +416,13 @@ def make_trainer(
         "batch_size": cfg.batch_size,
         "patience": cfg.patience,
     }
+    if cfg.constraint and not (
+        cfg.algo == "rcal" or (cfg.algo == "csi" and cfg.csi_score == "rcal")
+    ):
+        raise UsageError(
+            f"--constraint applies to RCAL (--algo rcal, or csi with --csi-score rcal), not to "
+            f"--algo {cfg.algo}"
+        )
     if cfg.algo == "tree":
         return T.TreeTrainer(features=_tree_input(problem), **common)
     if cfg.algo == "scirl":
@@ -432,11 +446,6 @@ def make_trainer(
         )
 
     extra = parse_constraints(cfg, problem)
-    if extra and not (cfg.algo == "rcal" or (cfg.algo == "csi" and cfg.csi_score == "rcal")):
-        raise UsageError(
-            f"--constraint applies to RCAL (--algo rcal, or csi with --csi-score rcal), not to "
-            f"--algo {cfg.algo}"
-        )
     if problem.obs_dim is not None and any(c.name == "state_only_reward" for c, _ in extra):
         raise UsageError(
             "--constraint state-only needs integer states: on vector observations a state-only "
@@ -597,7 +606,9 @@ def fit_problems(
 ) -> list[tuple[Any, dict[str, Any]]]:
     """:func:`fit_problem` of each ``(cfgs[i], problems[i])``, the gradient learners' loops
     run as one batched program where they can share one
-    (:func:`lfd_torch.trainers.batched.fit_many`): the same results, to rounding. No logger."""
+    (:func:`lfd_torch.trainers.batched.fit_many`): the same results, to rounding, except where
+    rounding changes a normalised subgradient's path (linear RCAL's sampled penalty: see
+    docs/benchmarks.md). No logger."""
     from lfd_torch.trainers.batched import fit_many
 
     step1s = [None] * len(cfgs) if step1s is None else step1s
@@ -784,7 +795,9 @@ def garnet_cost(cfg: TrainConfig) -> tuple[float, float]:
     and the exact solves (the expert's, the evaluations, Proj/MWAL/MMP's). An order of
     magnitude, for refusing a run that cannot fit, not a measurement."""
     s, a, b = 10**cfg.n_dims, 5, 5
-    garnet = s * a * b * 16 + s * a * 8 * 6
+    # successors and probabilities, the expert's Q and its copies, and make_garnet's draws
+    # (float64 [S, A, B, d] offsets and an int64 copy) while it builds them
+    garnet = s * a * b * 16 + s * a * 8 * 6 + 2 * s * a * b * cfg.n_dims * 8
     k = s if cfg.features == "tabular" else (s // 2 if cfg.features == "rbf" else cfg.n_dims)
     basis = s * k * 8 if cfg.features == "rbf" else 0
     params = k * a * 8 * 8

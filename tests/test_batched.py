@@ -144,3 +144,40 @@ def test_seconds_count_a_share_of_the_batched_loop(batches) -> None:
     features = TabularFeatures(GARNET.n_states)
     many = fit_many([_make("classif", features) for _ in batches], batches)
     assert all(r.metrics["seconds"] > 0 for r in many)
+
+
+def _equal_to_fit(make, batches, mdp) -> None:
+    alone = [make(i).fit(b, mdp=mdp) for i, b in enumerate(batches)]
+    many = fit_many([make(i) for i in range(len(batches))], batches, mdps=[mdp] * len(batches))
+    for a, m in zip(alone, many, strict=True):
+        torch.testing.assert_close(m.score.theta, a.score.theta, rtol=0, atol=1e-10)
+        assert torch.equal(m.policy, a.policy)
+
+
+def test_fits_over_different_bases_of_one_width_are_not_batched_together(batches) -> None:
+    """RBF bases of one width but another sigma: each fit over its own basis."""
+    from lfd_torch.features import RBFFeatures
+
+    bases = [RBFFeatures(GARNET.coords, sigma=s) for s in (1.0, 3.0, 1.0)]
+    _equal_to_fit(
+        lambda i: ClassifTrainer(score=LinearScore(bases[i], GARNET.n_actions), steps=30),
+        batches,
+        GARNET.mdp,
+    )
+
+
+def test_scirl_fits_of_different_widths_and_with_constraints(batches) -> None:
+    """SCIRL over a tabular and an RBF basis in one call (two reward-feature widths), and a
+    SCIRL with a constraint (the program has none for SCIRL: its own fit runs)."""
+    from lfd_torch.features import RBFFeatures
+    from lfd_torch.trainers.constraints import L1Sparsity
+
+    bases = [TabularFeatures(GARNET.n_states), RBFFeatures(GARNET.coords), TabularFeatures(100)]
+    _equal_to_fit(lambda i: SCIRLTrainer(features=bases[i], steps=30), batches, GARNET.mdp)
+    constrained = SCIRLTrainer(features=bases[0], steps=30, constraints=[(L1Sparsity(), 1.0)])
+    assert not batchable(constrained)
+    _equal_to_fit(
+        lambda i: SCIRLTrainer(features=bases[0], steps=30, constraints=[(L1Sparsity(), 1.0)]),
+        batches,
+        GARNET.mdp,
+    )

@@ -84,3 +84,14 @@ def test_a_prior_line_equals_the_cli_run_of_its_config() -> None:
     problem = garnet_problem(garnet, *unit_data(sweep, unit, garnet, 10), sweep.gamma)
     _, m = fit_problem(dataclasses.replace(cfg), problem, evaluator=Evaluator(garnet.mdp))
     assert record["T"] == pytest.approx(m["T"], abs=1e-9)
+
+
+def test_a_prior_built_from_the_problem_is_a_valid_line() -> None:
+    """``module:Class`` priors with ``from_problem`` are checked without a problem (it is built
+    per data set in the unit)."""
+    line = "CSI-linear+lfd_torch.trainers.priors:DemoStateReward:5"
+    assert algorithm_overrides(line, FIGURES[7])["constraint"] == [
+        "lfd_torch.trainers.priors:DemoStateReward:5"
+    ]
+    with pytest.raises(ValueError, match="not a RewardConstraint subclass"):
+        algorithm_overrides("CSI+lfd_torch.trainers.priors:resampled_kernel", FIGURES[7])

@@ -344,6 +344,8 @@ def test_demo_episodes_keeps_the_first_trajectories(demos: Path, capsys) -> None
         (["--n-dims", "12"], r"--n-dims 12: must be 1 to 9"),
         (["--n-dims", "5", "--features", "rbf"], r"over --memory-budget 8 GiB; raise"),
         (["--memory-budget", "0"], r"--memory-budget 0.0: must be a number of GiB > 0"),
+        (["--algo", "scirl", "--constraint", "state-only"], r"--constraint applies to RCAL"),
+        (["--algo", "classif", "--constraint", "l1:0.5"], r"not to --algo classif"),
         (["--expert-trajectories", "1e9"], r"invalid int value: '1e9'"),
         (["--expert-trajectories", "1000000000"], r"more than 10,000,000"),
         (["--hidden", "100000,100000", "--score", "mlp"], r"more than 50,000,000"),
@@ -375,9 +377,9 @@ def test_the_size_estimate_matches_measured_peaks_at_d4() -> None:
 
 
 def test_a_long_run_within_the_budget_states_its_estimate(capsys) -> None:
-    train.check_config(train.TrainConfig(n_dims=6))  # about 1.2 GiB and 11 min: allowed
+    train.check_config(train.TrainConfig(n_dims=6))  # about 3.5 GiB and 11 min: allowed
     err = capsys.readouterr().err
-    assert err.startswith("note: --n-dims 6 --features tabular --algo rcal: about 1.2 GiB and 11")
+    assert err.startswith("note: --n-dims 6 --features tabular --algo rcal: about 3.5 GiB and 11")
     train.check_config(train.TrainConfig(n_dims=2))
     assert capsys.readouterr().err == ""
 

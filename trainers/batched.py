@@ -10,7 +10,11 @@ tabular problem depends on the counts only).
 Each problem's result is the one :meth:`Trainer.fit` gives, to rounding: the same objective per
 problem (summed in another order), the same subgradients (torch's ``amax`` splits the gradient
 evenly among tied maxima in both), the same step ``alpha_t g / ||g||`` with each problem's own
-norm, the same best-iterate rule. ``tests/test_batched.py`` checks it against :meth:`fit`.
+norm, the same best-iterate rule. ``tests/test_batched.py`` checks it against :meth:`fit`. A
+normalised subgradient amplifies rounding where the criterion has kinks at exact zeros: linear
+RCAL's sampled penalty ``|r_j|``, where a rounding difference turns a subgradient 0 into +-1, so
+its path may part from :meth:`fit`'s after some steps (docs/benchmarks.md: 7 of 84 figure-8
+records moved).
 
 What runs batched: :class:`~lfd_torch.trainers.classif.ClassifTrainer` and
 :class:`~lfd_torch.trainers.rcal.RCALTrainer` with a :class:`~lfd_torch.scores.LinearScore`,
@@ -59,8 +63,10 @@ def batchable(trainer: Trainer) -> bool:
         return False
     if trainer.patience is not None or trainer.logger.enabled:
         return False
-    if type(trainer) is SCIRLTrainer and trainer.mu_kind != "lstd":
-        return False
+    if type(trainer) is SCIRLTrainer and (
+        trainer.mu_kind != "lstd" or any(callable(w) or w != 0 for _, w in trainer.constraints)
+    ):
+        return False  # the program's SCIRL is the large margin alone
     for constraint, weight in trainer.constraints:
         if type(constraint) not in _PRIOR_KINDS or callable(weight):
             return False
@@ -92,6 +98,7 @@ def fit_many(
     runs: dict[int, _Run] = {}
     groups: dict[Any, list[int]] = {}
     gradient: dict[int, GradientTrainer] = {}
+    bases: list[Tensor] = []  # the distinct non-tabular bases of the fits (_basis_table)
     for i, (trainer, batch) in enumerate(zip(trainers, batches, strict=True)):
         if not batchable(trainer) or batch.n_states is None:
             results[i] = trainer.fit(batch, mdp=mdps[i], evaluate=evaluates[i])
@@ -107,7 +114,7 @@ def fit_many(
             trainer._loop(run)
             results[i] = trainer._end(run)
             continue
-        groups.setdefault(_group_key(trainer, run), []).append(i)
+        groups.setdefault(_group_key(trainer, run, bases), []).append(i)
     for members in groups.values():
         start = time.perf_counter()
         program = _Program([gradient[i] for i in members], [runs[i] for i in members])
@@ -135,17 +142,18 @@ def _tie_split(values: Tensor, top: Tensor, keepdim: bool = False) -> Tensor:
     return mask / mask.sum(-1, keepdim=True)
 
 
-def _group_key(trainer: GradientTrainer, run: _Run) -> tuple[Any, ...]:
-    """Fits that can share a program: same class, loop settings, problem sizes, model and
-    (for linear scores) basis object."""
+def _group_key(trainer: GradientTrainer, run: _Run, bases: list[Tensor]) -> tuple[Any, ...]:
+    """Fits that can share a program: same class, loop settings, problem sizes, model, parameter
+    shape and (for linear scores over a non-tabular basis) the same basis table."""
     batch = run.batch
+    assert isinstance(run.score, LinearScore | SCIRLScore)  # _batchable_score
     weights = tuple(
         (type(c).__name__, float(w))  # type: ignore[arg-type]  # batchable: constant weights
         for c, w in trainer.constraints
     )
-    basis = None
-    if isinstance(run.score, LinearScore):
-        basis = (type(run.score.features), run.score.features.dim)
+    basis: tuple[Any, ...] = (tuple(run.score.theta.shape),)
+    if isinstance(run.score, LinearScore) and not isinstance(run.score.features, TabularFeatures):
+        basis += (_basis_table(run.score, batch.n_states, bases),)
     return (
         type(trainer),
         trainer.gradient_steps(),
@@ -159,6 +167,21 @@ def _group_key(trainer: GradientTrainer, run: _Run) -> tuple[Any, ...]:
         _model_key(run.mdp) if any(w for _, w in weights) else None,
         basis,
     )
+
+
+def _basis_table(score: LinearScore, n_states: int | None, bases: list[Tensor]) -> int:
+    """An index into ``bases`` (the tables ``psi`` over all states seen so far in one
+    :func:`fit_many` call) naming this score's: equal tables, of any features objects (a fit
+    works on a copy of its score), get one index, so that a group shares one basis."""
+    assert n_states is not None
+    states = torch.arange(n_states, device=score.theta.device)
+    with torch.no_grad():
+        psi = score.features(states).to(score.theta.dtype)
+    for i, known in enumerate(bases):
+        if known.shape == psi.shape and torch.equal(known, psi):
+            return i
+    bases.append(psi)
+    return len(bases) - 1
 
 
 def _model_key(mdp: TabularMDP | None) -> tuple[Any, ...] | None:

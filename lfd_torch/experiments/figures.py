@@ -89,7 +89,7 @@ def algorithm_overrides(name: str, fig: FigureSpec) -> dict[str, Any]:
         from lfd_torch.train import TrainConfig, UsageError, parse_constraints
 
         try:  # the names and weights, as the CLI's --constraint checks them
-            parse_constraints(TrainConfig(constraint=list(priors)))
+            parse_constraints(TrainConfig(constraint=list(priors)), build=False)
         except UsageError as err:
             raise ValueError(f"{name}: {err}") from None
         return {**algorithm_overrides(base, fig), "constraint": list(priors)}

@@ -265,6 +265,8 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
     ]
     # fits run on each data set, by config, with their seconds (reused fits included)
     fitted: list[dict[str, tuple[Any, float]]] = [{} for _ in grid]
+    # every fit by its whole config: (result, metrics, seconds)
+    made: list[dict[str, tuple[Any, dict[str, Any], float]]] = [{} for _ in grid]
 
     def fit_line(cfgs: list[Any], where: list[int]) -> list[tuple[Any, dict[str, Any], float]]:
         """Fit ``cfgs[i]`` on ``problems[where[i]]``, all at once: the gradient learners' loops
@@ -279,15 +281,26 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
         if missing:
             fit_line([_base_config(cfgs[i]) for i in missing], [where[i] for i in missing])
         step1 = [fitted[j].get(k or "", (None, 0.0)) for j, k in zip(where, keys, strict=True)]
+        # a fit already made (a hidden step-1 fit of an earlier line, the same config) is not
+        # made again
+        todo = [
+            i
+            for i, (j, c) in enumerate(zip(where, cfgs, strict=True))
+            if _config_key(c) not in made[j]
+        ]
         outs = fit_problems(
-            cfgs, [problems[j] for j in where], [evaluator] * len(cfgs), [r for r, _ in step1]
+            [cfgs[i] for i in todo],
+            [problems[where[i]] for i in todo],
+            [evaluator] * len(todo),
+            [step1[i][0] for i in todo],
         )
-        done = []
-        for j, cfg, (result, m), (_, before) in zip(where, cfgs, outs, step1, strict=True):
-            seconds = m["seconds"] + before
-            fitted[j][_fit_key(cfg)] = (result, seconds)
-            done.append((result, m, seconds))
-        return done
+        for i, (result, m) in zip(todo, outs, strict=True):
+            j = where[i]
+            seconds = m["seconds"] + step1[i][1]
+            fitted[j][_fit_key(cfgs[i])] = (result, seconds)
+            made[j][_config_key(cfgs[i])] = (result, m, seconds)
+        out = [made[j][_config_key(c)] for j, c in zip(where, cfgs, strict=True)]
+        return out
 
     found: dict[tuple[int, str], dict[str, Any]] = {}
     for name in sweep.algorithms:
@@ -323,6 +336,11 @@ def _fit_key(cfg: Any, algo: str | None = None) -> str:
         for name in ("lam", "constraint"):
             fields.pop(name, None)
     return json.dumps(fields, sort_keys=True, default=str)
+
+
+def _config_key(cfg: Any) -> str:
+    """The whole config of a fit (CSI's step-2 fields included)."""
+    return json.dumps(dataclasses.asdict(cfg), sort_keys=True, default=str)
 
 
 def _base_config(cfg: Any) -> Any:
