@@ -222,7 +222,6 @@ class _Program:
             for c, w in first.constraints
             if float(w) != 0  # type: ignore[arg-type]
         ]
-        self.weight = bool(self.priors)
         self.mdp = run0.mdp
         self.steps = first.gradient_steps()
         self.scale = default_lr("subgradient") if first.lr is None else first.lr
@@ -255,9 +254,9 @@ class _Program:
             c = torch.bincount(flat, minlength=s * a).to(torch.float64) / len(flat)
             counts.append(c.reshape(s, a))
         self.counts = torch.stack(counts)  # [P, S, A]
-        if self.weight and self.mdp is None:
+        if self.priors and self.mdp is None:
             self._setup_sampled()
-        if self.weight and self.mdp is not None:
+        if self.priors and self.mdp is not None:
             mdp = self.mdp
             self.next_flat = mdp.next_states.reshape(-1).to(self.device)  # [S A B]
             self.probs = mdp.probs.to(torch.float64)  # [S, A, B]
@@ -302,16 +301,18 @@ class _Program:
         # max_b (Q(s, b) + l(a, b)) for every (s, a): [P, S, A(a_E), A(b)] -> [P, S, A]
         lifted = (q.unsqueeze(-2) + self.margins).amax(-1)
         total = ((lifted - q) * self.counts).sum((-2, -1))
-        if self.weight:
+        if self.priors:
             r = j_star(self.mdp, q) if self.mdp is not None else self._sampled_residual(q)
             for kind, weight in self.priors:
                 total = total + weight * self._prior(kind, r)
         return total
 
-    def _sampled_residual(self, q: Tensor) -> Tensor:
+    def _sampled_residual(self, q: Tensor, v: Tensor | None = None) -> Tensor:
+        """``r_j = Q(s_j, a_j) - gamma (1 - terminated_j) max_b Q(s'_j, b)`` on each problem's
+        rows of D_R, ``[P, R]``; ``v`` is ``max_b Q`` when it is at hand."""
         p = q.shape[0]
         q_sa = q.reshape(p, -1).gather(1, self.sa)
-        v_next = q.amax(-1).gather(1, self.next)
+        v_next = (q.amax(-1) if v is None else v).gather(1, self.next)
         v_next = torch.where(self.terminal, torch.zeros_like(v_next), v_next)
         return q_sa - self.gamma * v_next
 
@@ -347,7 +348,7 @@ class _Program:
         total = ((lifted - q) * self.counts).sum((-2, -1))
         ties = _tie_split(lifted_all, lifted)
         grad_q = (self.counts.unsqueeze(-1) * ties).sum(-2) - self.counts
-        if self.weight:
+        if self.priors:
             pen, grad_pen = self._priors_step(q)
             total = total + pen
             grad_q = grad_q + grad_pen
@@ -366,10 +367,7 @@ class _Program:
             expect = (v[:, self.next_flat].reshape(p, s, a, -1) * self.probs).sum(-1)
             r = q - self.model_gamma * expect
         else:
-            q_flat = q.reshape(p, -1)
-            v_next = v.gather(1, self.next)
-            v_next = torch.where(self.terminal, torch.zeros_like(v_next), v_next)
-            r = q_flat.gather(1, self.sa) - self.gamma * v_next
+            r = self._sampled_residual(q, v)
         total = torch.zeros(p, dtype=q.dtype, device=q.device)
         g_r = torch.zeros_like(r)
         for kind, weight in self.priors:
@@ -383,7 +381,7 @@ class _Program:
                 1, self.next_flat, sent
             )
             return total, g_r - self.model_gamma * g_v.unsqueeze(-1) * v_ties
-        g_q = torch.zeros_like(q_flat).scatter_add_(1, self.sa, g_r)
+        g_q = torch.zeros_like(q.reshape(p, -1)).scatter_add_(1, self.sa, g_r)
         g_next = torch.where(self.terminal, torch.zeros_like(g_r), g_r)
         g_v = torch.zeros_like(v).scatter_add_(1, self.next, g_next)
         return total, g_q.reshape(p, s, a) - self.gamma * g_v.unsqueeze(-1) * v_ties
