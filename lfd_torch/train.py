@@ -515,6 +515,14 @@ class Evaluator:
         r = reward.detach().cpu().to(torch.float64)
         return float(normalized_error_of_reward(self.mdp, r, v_expert=self.v_expert))
 
+    def output(self, result: Any) -> float:
+        """``T`` of a fit's output on this model: an IRL reward re-optimised exactly here, else
+        the learned policy used as it is (Proj and MWAL: their reward, not their mixture). On
+        a changed model this is the transfer score ``T'`` (docs/spec.md section 9)."""
+        if result.reward is not None:
+            return self.reward(result.reward)
+        return self.policy(result.policy)["T"]
+
 
 def rollout_returns(
     env: Any, act: Callable[[Any], int], episodes: int, seed: int, max_steps: int = 100_000
@@ -715,12 +723,8 @@ def reoptimises(cfg: TrainConfig, problem: Problem) -> bool:
 
 
 def transfer_score(target: Any, result: Any) -> float:
-    """``T'`` on the target: an IRL reward re-optimised exactly there, else the learned policy
-    used as it is (Proj and MWAL transfer their reward, not their mixture)."""
-    if result.reward is not None:
-        reward = result.reward.detach().cpu().to(torch.float64)
-        return float(normalized_error_of_reward(target.mdp, reward))
-    return float(normalized_error(target.mdp, result.policy.cpu()))
+    """``T'`` on the target Garnet: :meth:`Evaluator.output` on its model."""
+    return Evaluator(target.mdp).output(result)
 
 
 def csi_head(cfg: TrainConfig, problem: Problem) -> str:

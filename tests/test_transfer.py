@@ -114,3 +114,54 @@ def test_transfer_needs_a_garnet(tmp_path: Path, capsys) -> None:
     assert rc == 2 and "has no model to change" in err and len(err.strip().splitlines()) == 1
     rc = train.main([*FAST, "--transfer-gamma", "1.0", "--out", str(tmp_path / "r")])
     assert rc == 2 and "must be in [0, 1)" in capsys.readouterr().err
+
+
+def test_a_transfer_sweep_scores_every_output_on_both_targets() -> None:
+    """``--figure transfer`` (docs/spec.md section 9): each record's ``T_transfer`` (Garnet
+    p + 10,000's successors) and ``T_gamma`` (discount 0.99) equal a dense recomputation from the
+    same learner fitted alone on the unit's data, its reward re-optimised on the target (IRL) or
+    its policy used as it is (IL); ``T`` is the figure's, as without transfer."""
+    from lfd_torch.experiments import Sweep
+    from lfd_torch.experiments.runner import Unit, run_unit, unit_config, unit_data
+
+    base = Sweep(
+        figures=(7, 8),
+        algorithms=("Classif", "RCAL-linear", "CSI-linear", "SCIRL", "MMP"),
+        h_grid=(5,),
+        n_garnets=1,
+        n_datasets=1,
+        steps=20,
+        solver_iterations=3,
+    )
+    sweep = Sweep(**{**base.to_json(), "transfer": True})
+    assert sweep.config_hash() != base.config_hash()
+    assert "transfer" not in base.to_json()  # sweeps without it keep their hash
+    garnet = make_garnet(2, gamma=0.9, seed=0)
+    targets = {
+        "T_transfer": garnet.transferred(seed=10000),
+        "T_gamma": garnet.transferred(gamma=0.99),
+    }
+    dense = {}
+    for key, target in targets.items():
+        p = np.zeros((garnet.n_states, garnet.n_actions, garnet.n_states))
+        ns, probs = target.mdp.next_states.numpy(), target.mdp.probs.numpy()
+        for i in range(garnet.n_states):
+            for j in range(garnet.n_actions):
+                np.add.at(p[i, j], ns[i, j], probs[i, j])
+        dense[key] = (p, target.mdp.reward.numpy(), float(target.mdp.gamma))
+    for figure in (7, 8):
+        unit = Unit(figure, 0, 0)
+        plain = run_unit(base, unit, "x")
+        rows = run_unit(sweep, unit, "x")
+        assert [(r["algo"], r["T"]) for r in rows] == [(r["algo"], r["T"]) for r in plain]
+        problem = train.garnet_problem(garnet, *unit_data(sweep, unit, garnet, 5), 0.9)
+        for row in rows:
+            result, _ = train.fit_problem(unit_config(sweep, unit, row["algo"], 5), problem)
+            for key, (p, r, gamma) in dense.items():
+                if result.reward is not None:  # IRL: re-optimised on the target
+                    learned = result.reward.numpy().astype(np.float64)
+                    pi = _greedy(_q_star(p, learned, gamma))
+                else:  # IL: as it is
+                    pi = result.policy.numpy().astype(np.float64)
+                want = _t(p, r, gamma, pi)
+                assert row[key] == pytest.approx(want, abs=1e-6), (figure, row["algo"], key)

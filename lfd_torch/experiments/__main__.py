@@ -2,6 +2,11 @@
 
     python -m lfd_torch.experiments --preset quick --figure all --out runs/bridging-quick
     python -m lfd_torch.experiments --preset paper --figure 7 --workers 2
+    python -m lfd_torch.experiments --preset quick --figure transfer
+
+``--figure transfer`` runs figures 7 and 8 (settings 1 and 2, d = 2) and scores every output on
+two changed Garnets as well (docs/spec.md section 9): ``T_transfer`` (Garnet p + 10,000's
+dynamics) and ``T_gamma`` (the discount 0.99), with ``transfer.png`` and ``transfer.md``.
 
 Every preset value can be overridden by a flag. Results go to ``OUT/results.jsonl`` (resumable:
 rerun the same command after a kill), then ``summary.csv``, ``fig{N}.png`` and ``claims.md``.
@@ -24,6 +29,7 @@ from lfd_torch.experiments.figures import (
     ALGORITHMS,
     EXTRA_ALGORITHMS,
     PRESETS,
+    TRANSFER_FIGURES,
     Sweep,
     constrained_lines,
 )
@@ -61,7 +67,12 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m lfd_torch.experiments",
         description="Reproduce the experiment of Piot, Geist & Pietquin (TNNLS 2017), Section V.",
     )
-    p.add_argument("--figure", default="all", help="6, 7, 8, 9, 10, a comma list, or all")
+    p.add_argument(
+        "--figure",
+        default="all",
+        help="6, 7, 8, 9, 10, a comma list, all, or transfer (figures 7 and 8, every output also "
+        "scored on a Garnet with other dynamics and with the discount 0.99)",
+    )
     p.add_argument("--preset", default="quick", choices=sorted(PRESETS))
     p.add_argument(
         "--algorithms",
@@ -105,7 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="figures of the same d draw the same data sets on a Garnet (default: each "
         "figure its own, as the committed paper run)",
     )
-    p.add_argument("--out", default=None, help="results directory (default runs/bridging-PRESET)")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="results directory (default runs/bridging-PRESET, runs/bridging-PRESET-transfer)",
+    )
     p.add_argument("--workers", type=int, default=None, help="processes (default: the cores)")
     p.add_argument("--backend", default="local", choices=("local", "ray"))
     p.add_argument("--address", default=None, help="Ray cluster address (with --backend ray)")
@@ -136,7 +151,9 @@ def _depth(text: str) -> int | str:
 
 def sweep_from_args(args: argparse.Namespace) -> Sweep:
     values = dict(PRESETS[args.preset])
-    if args.figure != "all":
+    if args.figure == "transfer":
+        values.update(figures=TRANSFER_FIGURES, transfer=True)
+    elif args.figure != "all":
         values["figures"] = _ints(args.figure, "--figure")
     if args.algorithms:
         values["algorithms"] = tuple(a.strip() for a in args.algorithms.split(",") if a.strip())
@@ -173,7 +190,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError("--address is for --backend ray")
     except ValueError as err:
         return _fail(err)
-    out = Path(args.out or f"runs/bridging-{args.preset}")
+    suffix = "-transfer" if sweep.transfer else ""
+    out = Path(args.out or f"runs/bridging-{args.preset}{suffix}")
     if args.report_only:
         from lfd_torch.experiments.aggregate import load_records, write_report
         from lfd_torch.experiments.runner import RESULTS

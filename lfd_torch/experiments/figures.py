@@ -19,6 +19,9 @@ __all__ = [
     "PRESETS",
     "algorithm_overrides",
     "constrained_lines",
+    "TRANSFER_FIGURES",
+    "TRANSFER_SEED_OFFSET",
+    "TRANSFER_GAMMA",
 ]
 
 
@@ -149,6 +152,10 @@ class Sweep:
     # max depth of boosted RCAL's regression trees (RCAL and CSI's step 1); SPEC is silent, 6 is
     # the first paper run's; "auto" is boost_depth_rule's (scripts/diagnose_boost_depth.py)
     boost_depth: int | str = 6
+    # every record also scores the run's output on two changed Garnets (docs/spec.md section 9):
+    # T_transfer on the successors of Garnet p + TRANSFER_SEED_OFFSET, T_gamma with the discount
+    # TRANSFER_GAMMA; an IL policy is used as it is, an IRL reward re-optimised exactly there
+    transfer: bool = False
 
     def to_json(self) -> dict[str, Any]:
         out = json.loads(json.dumps(dataclasses.asdict(self)))
@@ -180,7 +187,7 @@ class Sweep:
         return self
 
 
-_LATER_FIELDS = ("shared_data", "boost_depth")
+_LATER_FIELDS = ("shared_data", "boost_depth", "transfer")
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(Sweep) if f.name in _LATER_FIELDS}
 
 
@@ -197,6 +204,14 @@ def resolved_boost_depth(sweep: Sweep, fig: FigureSpec, n_actions: int = 5) -> i
     if sweep.boost_depth == "auto":
         return boost_depth_rule(10**fig.d, n_actions)
     return int(sweep.boost_depth)
+
+
+# --figure transfer: the protocol of settings 1 and 2 at d = 2 (figures 7 and 8) with the transfer
+# scores; the target Garnet of Garnet p is p + TRANSFER_SEED_OFFSET (docs/spec.md section 9), the
+# second target keeps the dynamics and discounts with TRANSFER_GAMMA
+TRANSFER_FIGURES: tuple[int, ...] = (7, 8)
+TRANSFER_SEED_OFFSET = 10_000
+TRANSFER_GAMMA = 0.99
 
 
 PRESETS: dict[str, dict[str, Any]] = {

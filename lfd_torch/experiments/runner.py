@@ -38,6 +38,8 @@ import numpy as np
 from lfd_torch.atomic import atomic_write_text, write_all
 from lfd_torch.experiments.figures import (
     FIGURES,
+    TRANSFER_GAMMA,
+    TRANSFER_SEED_OFFSET,
     Sweep,
     algorithm_overrides,
     resolved_boost_depth,
@@ -196,6 +198,13 @@ def units_of(sweep: Sweep) -> list[Unit]:
     ]
 
 
+def transfer_seed(garnet: int) -> int:
+    """The seed of the Garnet whose successors are Garnet ``garnet``'s transfer target
+    (docs/spec.md section 9: ``s' = s + 10,000``, outside the sweeps' Garnets 0-99 and the
+    held-out Garnets 1000-1003 and 9000-9307 of the diagnostics)."""
+    return garnet + TRANSFER_SEED_OFFSET
+
+
 def data_seed(sweep: Sweep, unit: Unit, h_e: int) -> int:
     """A stable seed per (figure, Garnet, data set, H_E): the same data whatever runs it.
 
@@ -259,6 +268,13 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
     # the Garnet depends on (figure's d, p) only: figures 7-10 share their d=2 Garnets
     garnet = make_garnet(fig.d, gamma=sweep.gamma, seed=unit.garnet)
     evaluator = Evaluator(garnet.mdp)
+    # the changed Garnets the outputs are also scored on (sweep.transfer), by record key
+    targets: dict[str, Any] = {}
+    if sweep.transfer:
+        targets = {
+            "T_transfer": Evaluator(garnet.transferred(seed=transfer_seed(unit.garnet)).mdp),
+            "T_gamma": Evaluator(garnet.transferred(gamma=TRANSFER_GAMMA).mdp),
+        }
     grid = list(sweep.h_grid)
     problems = [
         garnet_problem(garnet, *unit_data(sweep, unit, garnet, h), sweep.gamma) for h in grid
@@ -307,7 +323,7 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
         # one algorithm over the whole H_E grid at once
         cfgs = [unit_config(sweep, unit, name, h) for h in grid]
         outs = fit_line(cfgs, list(range(len(grid))))
-        for h_e, (_, m, seconds) in zip(grid, outs, strict=True):
+        for h_e, (result, m, seconds) in zip(grid, outs, strict=True):
             found[(h_e, name)] = {
                 "figure": unit.figure,
                 "setting": fig.setting,
@@ -322,6 +338,7 @@ def run_unit(sweep: Sweep, unit: Unit, config_hash: str, threads: int = 1) -> li
                 "seconds": seconds,
                 "seed": data_seed(sweep, unit, h_e),
                 "config_hash": config_hash,
+                **{key: target.output(result) for key, target in targets.items()},
             }
     # the records in the order they always had: by H_E, then by algorithm
     return [found[(h, name)] for h in grid for name in sweep.algorithms]
