@@ -35,6 +35,8 @@ from lfd_torch.experiments.figures import ALGORITHMS, FIGURES
 
 __all__ = [
     "SUMMARY_COLUMNS",
+    "TRANSFER_STATS",
+    "TRANSFER_COLUMNS",
     "BOOTSTRAP_SAMPLES",
     "MATCH_TOL",
     "UNCHANGED_TOL",
@@ -69,6 +71,18 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "mean_seconds",
     "mean_T_policy",
     "mean_T_mixture",
+)
+
+# the transfer scores of a --figure transfer sweep (docs/spec.md section 9) and their columns,
+# written only when the records carry them (other summaries keep their columns)
+TRANSFER_STATS: tuple[str, ...] = ("T_transfer", "T_gamma")
+TRANSFER_COLUMNS: tuple[str, ...] = (
+    "mean_T_transfer",
+    "ci_low_T_transfer",
+    "ci_high_T_transfer",
+    "mean_T_gamma",
+    "ci_low_T_gamma",
+    "ci_high_T_gamma",
 )
 
 BOOTSTRAP_SAMPLES = 2000
@@ -181,7 +195,11 @@ def summarize(records: Sequence[dict[str, Any]], *, seed: int = 0) -> list[dict[
     - ``mean_seconds``, ``mean_T_policy``, ``mean_T_mixture``: means over the finite values
       present, ``None`` (an empty CSV cell) when there are none.
     - ``per_garnet`` (not a CSV column): ``{"mean_T" | "std_A" | "mean_seconds": {garnet:
-      value}}``, the per-Garnet values behind the paired intervals of :func:`check_claims`.
+      value}}``, the per-Garnet values behind the paired intervals of :func:`check_claims`
+      (and ``"T_transfer"`` / ``"T_gamma"`` in a transfer sweep's rows).
+    - ``mean_T_transfer``, ``ci_low_T_transfer``, ``ci_high_T_transfer`` and the same for
+      ``T_gamma``: the transfer scores' means and Garnet-bootstrap intervals, when the records
+      carry them (``TRANSFER_STATS``).
     """
     groups: dict[tuple[int, str, int], dict[tuple[int, int], dict[str, Any]]] = {}
     for i, rec in enumerate(records):
@@ -239,6 +257,20 @@ def summarize(records: Sequence[dict[str, Any]], *, seed: int = 0) -> list[dict[
             "std_A": {p: s for p, (_, s) in stats.items()},
             "mean_seconds": {p: float(np.mean(v)) for p, v in seconds.items()},
         }
+        for stat in TRANSFER_STATS:  # T' of a transfer sweep: its mean, interval, per Garnet
+            scores: dict[int, list[float]] = {}
+            for (garnet, _), rec in sorted(groups[key].items()):
+                v = _finite(rec.get(stat))
+                if v is not None:
+                    scores.setdefault(garnet, []).append(v)
+            if scores:
+                sums = np.array([sum(v) for v in scores.values()])
+                counts = np.array([len(v) for v in scores.values()], dtype=np.float64)
+                row[f"mean_{stat}"] = float(sums.sum() / counts.sum())
+                row[f"ci_low_{stat}"], row[f"ci_high_{stat}"] = _bootstrap_ci(
+                    sums, counts, np.random.default_rng(seed)
+                )
+                row["per_garnet"][stat] = {p: float(np.mean(v)) for p, v in scores.items()}
         row["mean_seconds"] = _mean(r.get("seconds") for r in recs)
         row["mean_T_policy"] = _mean(r.get("T_policy") for r in recs)
         row["mean_T_mixture"] = _mean(r.get("T_mixture") for r in recs)
@@ -255,13 +287,17 @@ def _atomic_write_bytes(path: PathLike, data: bytes) -> Path:
 
 
 def write_summary_csv(rows: Sequence[dict[str, Any]], path: PathLike) -> Path:
-    """``rows`` as CSV with the columns of ``SUMMARY_COLUMNS`` in that order (None: empty cell;
-    floats at full precision), written atomically."""
+    """``rows`` as CSV with the columns of ``SUMMARY_COLUMNS`` in that order, then
+    ``TRANSFER_COLUMNS`` when a row has a transfer score (None: empty cell; floats at full
+    precision), written atomically."""
+    columns = SUMMARY_COLUMNS
+    if any(row.get(c) is not None for row in rows for c in TRANSFER_COLUMNS):
+        columns += TRANSFER_COLUMNS
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(SUMMARY_COLUMNS)
+    writer.writerow(columns)
     for row in rows:
-        writer.writerow(["" if row.get(c) is None else row[c] for c in SUMMARY_COLUMNS])
+        writer.writerow(["" if row.get(c) is None else row[c] for c in columns])
     return _atomic_write_bytes(path, buf.getvalue().encode())
 
 
@@ -289,6 +325,15 @@ def coverage(rows: Sequence[dict[str, Any]]) -> dict[int, tuple[int, int, int]]:
     return dict(sorted(out.items()))
 
 
+def line_style(algo: str, algos: Sequence[str]) -> dict[str, str]:
+    """The colour and marker of ``algo`` in every figure: by its place in ``ALGORITHMS``, then
+    (an extra line) by its place among the extra lines of ``algos``, so that two lines of one
+    plot never share both."""
+    extras = [a for a in algos if a not in ALGORITHMS]
+    k = ALGORITHMS.index(algo) if algo in ALGORITHMS else len(ALGORITHMS) + extras.index(algo)
+    return {"color": f"C{k % 10}", "marker": _MARKERS[k % len(_MARKERS)]}
+
+
 def plot_figure(rows: Sequence[dict[str, Any]], figure: int, path: PathLike) -> Path:
     """Figure ``figure`` as the paper draws it: (a) mean T against H_E with its bootstrap band,
     (b) std_A against H_E, one line per algorithm, log-scale H_E; a PNG written atomically.
@@ -305,13 +350,11 @@ def plot_figure(rows: Sequence[dict[str, Any]], figure: int, path: PathLike) -> 
     title = _figure_title(mine, figure)
     fig = Figure(figsize=(11, 4), dpi=100, layout="constrained")
     ax_t, ax_s = fig.subplots(1, 2)
-    colours = [f"C{i}" for i in range(10)]
     algos = sorted({r["algo"] for r in mine}, key=_algo_order)
     h_all = sorted({r["H_E"] for r in mine})
     for algo in algos:
         pts = sorted((r for r in mine if r["algo"] == algo), key=lambda r: r["H_E"])
-        k = _algo_order(algo)[0] if algo in ALGORITHMS else len(ALGORITHMS) + algos.index(algo)
-        style = {"color": colours[k % 10], "marker": _MARKERS[k % len(_MARKERS)], "ms": 5}
+        style = {**line_style(algo, algos), "ms": 5}
         h = [r["H_E"] for r in pts]
         ax_t.plot(h, [r["mean_T"] for r in pts], label=algo, **style)
         ax_t.fill_between(
@@ -350,8 +393,10 @@ def write_report(
     records: Sequence[dict[str, Any]], out_dir: PathLike, *, seed: int = 0
 ) -> dict[str, Path]:
     """Write ``summary.csv``, ``fig{N}.png`` for every figure present, ``claims.md`` and the
-    ``tensorboard/`` runs of ``records`` into ``out_dir`` (created if needed). Returns their
-    paths: keys ``summary``, ``claims``, ``fig{N}`` and ``tensorboard``."""
+    ``tensorboard/`` runs of ``records`` into ``out_dir`` (created if needed), and for records of
+    a transfer sweep ``transfer.png`` and ``transfer.md``
+    (:mod:`lfd_torch.experiments.transfer`). Returns their paths: keys ``summary``, ``claims``,
+    ``fig{N}``, ``tensorboard``, ``transfer_plot`` and ``transfer``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = summarize(records, seed=seed)
@@ -359,6 +404,11 @@ def write_report(
     for f in sorted({r["figure"] for r in rows if r.get("mean_T") is not None}):
         paths[f"fig{f}"] = plot_figure(rows, f, out / f"fig{f}.png")
     paths["claims"] = write_claims_md(check_claims(rows), out / "claims.md", coverage(rows))
+    if any(r.get("mean_T_transfer") is not None for r in rows):  # a transfer sweep
+        from lfd_torch.experiments.transfer import plot_transfer, write_transfer_md
+
+        paths["transfer_plot"] = plot_transfer(rows, out / "transfer.png")
+        paths["transfer"] = write_transfer_md(rows, out / "transfer.md")
     from lfd_torch.experiments.tensorboard import write_tensorboard
 
     paths["tensorboard"] = write_tensorboard(rows, out / "tensorboard")
