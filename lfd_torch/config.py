@@ -128,6 +128,12 @@ class TrainConfig:
     transfer_gamma: float | None = _f(
         None, "also score the output on the source dynamics with this discount (reward transfer)"
     )
+    transfer_env_kwargs: str = _f(
+        "",
+        "also score the run on --env with changed dynamics, a JSON object of constructor "
+        "arguments or numeric attributes, e.g. '{\"length\": 1.0}' (CartPole's pole twice as "
+        "long): the policy's return there, and a learned reward re-optimised there",
+    )
     reoptimise: bool | None = _f(
         None,
         "re-optimise a learned reward with stable-baselines3's DQN on the env and report the "

@@ -151,6 +151,7 @@ class Problem:
     save_mdp: Callable[[Path], Any] | None = None
     garnet: Any = None  # the source Garnet (Garnet runs)
     transfer: Any = None  # the target Garnet of --transfer-seed / --transfer-gamma
+    transfer_env: Any = None  # the env with the dynamics of --transfer-env-kwargs
 
 
 def _garnet_problem(cfg: TrainConfig) -> Problem:
@@ -253,12 +254,7 @@ def make_env(cfg: TrainConfig) -> Any:
 
     import lfd_torch.envs  # noqa: F401  (registers lfd/ ids)
 
-    try:
-        kwargs = json.loads(cfg.env_kwargs) if cfg.env_kwargs.strip() else {}
-    except json.JSONDecodeError as err:
-        raise UsageError(f"--env-kwargs {cfg.env_kwargs!r} is not JSON ({err})") from err
-    if not isinstance(kwargs, dict):
-        raise UsageError(f"--env-kwargs must be a JSON object, got {cfg.env_kwargs!r}")
+    kwargs = _json_object(cfg.env_kwargs, "--env-kwargs")
     try:
         return gym.make(cfg.env, **kwargs)
     except Exception as err:  # gymnasium raises several types for unknown or broken ids
@@ -340,7 +336,31 @@ def make_problem(cfg: TrainConfig) -> Problem:
         problem.transfer = problem.garnet.transferred(
             seed=cfg.transfer_seed, gamma=cfg.transfer_gamma
         )
+    if cfg.transfer_env_kwargs.strip():
+        problem.transfer_env = make_transfer_env(cfg)
     return problem
+
+
+def _json_object(text: str, flag: str) -> dict[str, Any]:
+    try:
+        value = json.loads(text) if text.strip() else {}
+    except json.JSONDecodeError as err:
+        raise UsageError(f"{flag} {text!r} is not JSON ({err})") from err
+    if not isinstance(value, dict):
+        raise UsageError(f"{flag} must be a JSON object, got {text!r}")
+    return value
+
+
+def make_transfer_env(cfg: TrainConfig) -> Any:
+    """``--env`` made with ``--env-kwargs`` and changed by ``--transfer-env-kwargs``
+    (:func:`lfd_torch.envs.changes.make_changed_env`), every fault one :class:`UsageError`."""
+    from lfd_torch.envs.changes import make_changed_env
+
+    changes = _json_object(cfg.transfer_env_kwargs, "--transfer-env-kwargs")
+    try:
+        return make_changed_env(cfg.env, changes, **_json_object(cfg.env_kwargs, "--env-kwargs"))
+    except Exception as err:  # the env's own refusals too (gymnasium raises several types)
+        raise UsageError(f"--transfer-env-kwargs {cfg.transfer_env_kwargs}: {err}") from err
 
 
 # ------------------------------------------------------------------------------------ learner
@@ -686,6 +706,10 @@ def _scored(
 
         scored, returns = score_policy(cfg, problem, act)
         metrics.update(scored, eval_returns=returns.tolist())
+        if problem.transfer_env is not None:  # the policy as it is, on the changed dynamics
+            moved = rollout_returns(problem.transfer_env, act, cfg.eval_episodes, eval_seed(cfg))
+            metrics["transfer_return_mean"] = float(moved.mean())
+            metrics["transfer_return_std"] = float(moved.std())
     if problem.transfer is not None:
         metrics["T_transfer"] = transfer_score(problem.transfer, result)
     if result.reward_model is not None and reoptimises(cfg, problem):
@@ -693,24 +717,29 @@ def _scored(
         from lfd_torch.rewards import reoptimise
 
         start = time.perf_counter()
-        agent = reoptimise(
-            lambda: make_env(cfg),
-            result.reward_model,
-            task=cfg.env,
-            steps=cfg.rl_steps,
-            gamma=cfg.gamma,  # the discount the reward was learned for
-            seed=cfg.seed,
-        )
-        metrics["rl_seconds"] = time.perf_counter() - start
-
-        def agent_act(obs: Any) -> int:
-            return int(agent.predict(obs, deterministic=True)[0]) + int(
-                problem.env.action_space.start
+        # on the task, then (--transfer-env-kwargs) on the changed dynamics: a new agent there
+        where = [("reward_return", lambda: make_env(cfg), problem.env)]
+        if problem.transfer_env is not None:
+            where.append(("transfer_reward_return", lambda: make_transfer_env(cfg), None))
+        for key, make, env in where:
+            agent = reoptimise(
+                make,
+                result.reward_model,
+                task=cfg.env,
+                steps=cfg.rl_steps,
+                gamma=cfg.gamma,  # the discount the reward was learned for
+                seed=cfg.seed,
             )
+            target = problem.transfer_env if env is None else env
+            start_action = int(target.action_space.start)
 
-        returns = rollout_returns(problem.env, agent_act, cfg.eval_episodes, eval_seed(cfg))
-        metrics["reward_return_mean"] = float(returns.mean())
-        metrics["reward_return_std"] = float(returns.std())
+            def agent_act(obs: Any, agent: Any = agent, start_action: int = start_action) -> int:
+                return int(agent.predict(obs, deterministic=True)[0]) + start_action
+
+            returns = rollout_returns(target, agent_act, cfg.eval_episodes, eval_seed(cfg))
+            metrics[f"{key}_mean"] = float(returns.mean())
+            metrics[f"{key}_std"] = float(returns.std())
+        metrics["rl_seconds"] = time.perf_counter() - start
     return metrics
 
 
@@ -916,6 +945,11 @@ def check_config(cfg: TrainConfig) -> None:
             "--transfer-seed and --transfer-gamma score a run exactly on a changed Garnet; "
             f"--env {cfg.env} has no model to change"
         )
+    if cfg.transfer_env_kwargs.strip() and cfg.env == GARNET_ENV:
+        raise UsageError(
+            "--transfer-env-kwargs changes a Gymnasium task's dynamics; a Garnet changes with "
+            "--transfer-seed (other dynamics) or --transfer-gamma"
+        )
     if cfg.transfer_gamma is not None and not 0 <= cfg.transfer_gamma < 1:
         raise UsageError(f"--transfer-gamma {cfg.transfer_gamma}: must be in [0, 1)")
     if cfg.demo_episodes is not None and cfg.demo_episodes < 1:
@@ -1003,6 +1037,12 @@ def summary_line(cfg: TrainConfig, metrics: dict[str, Any]) -> str:
     if "reward_return_mean" in metrics:
         m, s = metrics["reward_return_mean"], metrics["reward_return_std"]
         parts.append(f"reward re-optimised: return={m:.3f}±{s:.3f}")
+    if "transfer_return_mean" in metrics:
+        m, s = metrics["transfer_return_mean"], metrics["transfer_return_std"]
+        parts.append(f"changed dynamics: return={m:.3f}±{s:.3f}")
+    if "transfer_reward_return_mean" in metrics:
+        m, s = metrics["transfer_reward_return_mean"], metrics["transfer_reward_return_std"]
+        parts.append(f"reward re-optimised there: return={m:.3f}±{s:.3f}")
     for key in ("T_policy", "T_mixture", "T_transfer"):
         if key in metrics:
             parts.append(f"{key}={metrics[key]:.4f}")

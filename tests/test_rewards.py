@@ -166,3 +166,20 @@ def test_csi_heads_other_than_mlp_are_refused_on_observations(demos: Path, tmp_p
     )
     err = capsys.readouterr().err
     assert rc == 2 and "CSI's reward is the MLP head" in err and not (tmp_path / "r").exists()
+
+
+def test_reoptimise_on_unchanged_dynamics_repeats_the_tasks_numbers(
+    demos: Path, tmp_path: Path
+) -> None:
+    """``--transfer-env-kwargs`` re-optimises the reward a second time, on the changed env; with
+    CartPole's own gravity the second agent is the first, seed for seed, and so are the IL
+    policy's returns."""
+    pytest.importorskip("stable_baselines3")
+    out = tmp_path / "r"
+    flags = ["--algo", "csi", "--rl-steps", "300", "--eval-episodes", "2"]
+    flags += ["--transfer-env-kwargs", '{"gravity": 9.8}', "--out", str(out)]
+    assert train.main(["--demos", str(demos), *FAST, *flags]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["transfer_reward_return_mean"] == m["reward_return_mean"]
+    assert m["transfer_reward_return_std"] == m["reward_return_std"]
+    assert m["transfer_return_mean"] == m["return_mean"]

@@ -1,0 +1,89 @@
+"""Changed dynamics for a Gymnasium task: the target of a reward-transfer run on an env without
+a model (``python -m lfd_torch.train --transfer-env-kwargs JSON``).
+
+A change is a JSON object of names and values. A name the env's constructor takes is passed to
+``gymnasium.make``; any other name must be a numeric attribute the env already has (CartPole's
+``length``, ``force_mag``, ``masspole``, ...), set on ``env.unwrapped`` after it is made. An env
+whose attributes derive from others has them re-derived (:data:`DERIVED`): CartPole's
+``total_mass`` and ``polemass_length`` follow ``masscart``, ``masspole`` and ``length``, and
+cannot be set themselves. Every fault is a ``ValueError`` that names the key and what would do::
+
+    env = make_changed_env("CartPole-v1", {"length": 1.0})  # a pole twice as long
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import numbers
+from collections.abc import Callable, Mapping
+from typing import Any
+
+__all__ = ["DERIVED", "make_changed_env", "numeric_attributes"]
+
+
+def _cartpole(env: Any) -> None:
+    env.total_mass = env.masspole + env.masscart
+    env.polemass_length = env.masspole * env.length
+
+
+DERIVED: dict[str, tuple[tuple[str, ...], Callable[[Any], None]]] = {
+    # class name -> (attributes derived from others, the function that re-derives them)
+    "CartPoleEnv": (("total_mass", "polemass_length"), _cartpole),
+}
+
+
+def numeric_attributes(env: Any) -> list[str]:
+    """The names of ``env.unwrapped``'s numeric (non-bool) instance attributes, sorted."""
+    base = env.unwrapped
+    return sorted(
+        k
+        for k, v in vars(base).items()
+        if isinstance(v, numbers.Real) and not isinstance(v, bool) and not k.startswith("_")
+    )
+
+
+def make_changed_env(env_id: str, changes: Mapping[str, Any], **make_kwargs: Any) -> Any:
+    """``gymnasium.make(env_id, **make_kwargs)`` with ``changes`` applied (module docstring)."""
+    import gymnasium as gym
+
+    if not isinstance(changes, Mapping) or not changes:
+        raise ValueError("a change of dynamics is a non-empty JSON object of names and values")
+    entry = gym.spec(env_id).entry_point
+    cls = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
+    try:
+        params = set(inspect.signature(cls).parameters)
+    except (TypeError, ValueError):
+        params = set()
+    made = {k: v for k, v in changes.items() if k in params}  # constructor arguments: any value
+    for key, value in changes.items():
+        if key in made:
+            continue
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise ValueError(f"{key}: an attribute takes a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ValueError(f"{key}: an attribute takes a finite number, got {value}")
+    env = gym.make(env_id, **{**make_kwargs, **made})
+    base = env.unwrapped
+    derived, rederive = DERIVED.get(type(base).__name__, ((), None))
+    settable = numeric_attributes(env)
+    for key, value in changes.items():
+        if key in made:
+            continue
+        if key in derived:
+            env.close()
+            raise ValueError(
+                f"{key} of {type(base).__name__} is derived from other attributes; change those "
+                f"instead (settable: {', '.join(a for a in settable if a not in derived)})"
+            )
+        if key not in settable:
+            env.close()
+            raise ValueError(
+                f"{env_id} has no numeric attribute or constructor argument {key!r}; it has "
+                f"{', '.join(a for a in settable if a not in derived)}"
+            )
+        old = getattr(base, key)
+        setattr(base, key, float(value) if isinstance(old, float) else value)
+    if rederive is not None:
+        rederive(base)
+    return env
