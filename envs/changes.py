@@ -52,7 +52,7 @@ def make_changed_env(env_id: str, changes: Mapping[str, Any], **make_kwargs: Any
     entry = gym.spec(env_id).entry_point
     cls = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
     try:
-        params = set(inspect.signature(cls).parameters)
+        params = set(inspect.signature(cls).parameters) if callable(cls) else set()
     except (TypeError, ValueError):
         params = set()
     made = {k: v for k, v in changes.items() if k in params}  # constructor arguments: any value

@@ -8,7 +8,7 @@ import argparse
 import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, NoReturn
+from typing import Any, Literal, NoReturn, get_args
 
 __all__ = [
     "GARNET_ENV",
@@ -21,7 +21,16 @@ __all__ = [
 ]
 
 GARNET_ENV = "lfd/Garnet-v0"
-ALGOS = ("classif", "tree", "rcal", "csi", "scirl", "proj", "mwal", "mmp")
+# the choice fields' types: the parser's choices and mypy's checks come from them
+Algo = Literal["classif", "tree", "rcal", "csi", "scirl", "proj", "mwal", "mmp"]
+FeaturesName = Literal["tabular", "rbf", "coords"]
+ScoreName = Literal["linear", "mlp", "boosted"]
+CSIScore = Literal["classif", "rcal"]
+CSIHead = Literal["exact", "ridge", "tree", "mlp"]
+ExpertMu = Literal["lstd", "monte-carlo"]
+RewardFeaturesName = Literal["state", "state-action"]
+Optimizer = Literal["subgradient", "adam"]
+ALGOS: tuple[str, ...] = get_args(Algo)
 TRAJECTORY_MATCHING = ("proj", "mwal", "mmp")
 
 
@@ -34,7 +43,7 @@ def _f(default: Any, help: str, **extra: Any) -> Any:
 class TrainConfig:
     """Everything a run depends on; every field is a flag (``n_dims`` -> ``--n-dims``)."""
 
-    algo: str = _f("rcal", "learner", choices=ALGOS)
+    algo: Algo = _f("rcal", "learner", choices=ALGOS)
     env: str = _f(GARNET_ENV, "Gymnasium env id (another id needs --demos)")
     env_kwargs: str = _f(
         "", "JSON keyword arguments of gym.make for --env, e.g. '{\"is_slippery\": false}'"
@@ -42,13 +51,13 @@ class TrainConfig:
     n_dims: int = _f(2, "Garnet grid dimension d (N_S = 10^d)")
     garnet_seed: int = _f(0, "seed naming the Garnet MDP")
     gamma: float = _f(0.9, "discount (SPEC decision: 0.9)")
-    features: str = _f(
-        "tabular", "state basis (coords: raw coordinates)", choices=("tabular", "rbf", "coords")
+    features: FeaturesName = _f(
+        "tabular", "state basis (coords: raw coordinates)", choices=get_args(FeaturesName)
     )
-    score: str = _f(
+    score: ScoreName = _f(
         "linear",
         "score function (boosted: RCAL's regression-tree ensemble)",
-        choices=("linear", "mlp", "boosted"),
+        choices=get_args(ScoreName),
     )
     hidden: str = _f("64,64", "MLP hidden widths, comma separated")
     known_dynamics: bool = _f(True, "the learner sees the model (else only samples D_NE)")
@@ -68,18 +77,23 @@ class TrainConfig:
             "out), l2 (1), or module:Class for a RewardConstraint of your own (1)"
         },
     )
-    csi_score: str = _f("rcal", "CSI step 1: the score learner", choices=("classif", "rcal"))
-    csi_head: str | None = _f(
+    csi_score: CSIScore = _f("rcal", "CSI step 1: the score learner", choices=get_args(CSIScore))
+    csi_head: CSIHead | None = _f(
         None,
         "CSI step 2 (default: exact with known dynamics, else ridge)",
-        choices=("exact", "ridge", "tree", "mlp"),
+        choices=get_args(CSIHead),
     )
     csi_heuristic: bool = _f(True, "CSI: add the authors' samples for non-expert actions")
-    mu: str = _f("lstd", "SCIRL's expert feature expectations", choices=("lstd", "mc"))
-    reward_features: str = _f(
+    expert_mu: ExpertMu = _f(
+        "lstd",
+        "the expert's feature expectations of SCIRL, Proj, MWAL and MMP: LSTD-mu on D_E or "
+        "Monte-Carlo sums",
+        choices=get_args(ExpertMu),
+    )
+    reward_features: RewardFeaturesName = _f(
         "state",
         "reward features xi of SCIRL and trajectory matching",
-        choices=("state", "state-action"),
+        choices=get_args(RewardFeaturesName),
     )
     boost_depth: int = _f(6, "max depth of each regression tree of boosted RCAL")
     solver_iterations: int = _f(10, "MDP solves of Proj, MWAL and MMP (paper: 10)")
@@ -87,11 +101,11 @@ class TrainConfig:
     steps: int | None = _f(
         None, "optimisation steps (default: 300, for linear and --score mlp alike)"
     )
-    optimizer: str | None = _f(
+    optimizer: Optimizer | None = _f(
         None,
         "optimiser (default: subgradient, the authors' normalised schedule, for linear scores; "
         "adam for --score mlp)",
-        choices=("subgradient", "adam"),
+        choices=get_args(Optimizer),
     )
     lr: float | None = _f(None, "step scale (subgradient: 3) or learning rate (adam: 1e-2)")
     weight_decay: float | None = _f(

@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal, cast
+from typing import Any
 
 # the command line: no torch there, so that `--help` and a bad flag are answered before the
 # heavy imports below (this module's imports after this block are E402 by design)
@@ -33,6 +33,7 @@ from lfd_torch.config import ALGOS as ALGOS  # re-exported: the CLI's names live
 from lfd_torch.config import (
     GARNET_ENV,
     TRAJECTORY_MATCHING,
+    CSIHead,
     TrainConfig,
     UsageError,
     parse_config,
@@ -449,8 +450,8 @@ def make_trainer(
         return T.SCIRLTrainer(
             features=make_features(cfg, problem),
             # str flags of these choices (argparse and the trainer check them)
-            mu=cast(Literal["lstd", "mc"], cfg.mu),
-            reward_features=cast(Literal["state", "state-action"], cfg.reward_features),
+            expert_mu=cfg.expert_mu,
+            reward_features=cfg.reward_features,
             **optim,
             **common,
         )
@@ -461,6 +462,7 @@ def make_trainer(
             features=make_features(cfg, problem),
             n_iterations=cfg.solver_iterations,
             reward_features=cfg.reward_features,
+            expert_mu=cfg.expert_mu,
             lspi_ridge=cfg.lspi_ridge,
             **common,
         )
@@ -508,7 +510,7 @@ def make_trainer(
         head_kwargs["hidden"] = _hidden(cfg)
     return T.CSITrainer(
         score_trainer=score_learner(cfg.csi_score),
-        head=cast("T.csi.HeadName", head),  # a str of HeadName: CSITrainer checks it
+        head=head,
         features=head_input,
         head_kwargs=head_kwargs,
         heuristic=cfg.csi_heuristic,
@@ -756,7 +758,7 @@ def transfer_score(target: Any, result: Any) -> float:
     return Evaluator(target.mdp).output(result)
 
 
-def csi_head(cfg: TrainConfig, problem: Problem) -> str:
+def csi_head(cfg: TrainConfig, problem: Problem) -> CSIHead:
     """CSI's step 2: ``cfg.csi_head``, else ``exact`` when the learner sees a model, else
     ``ridge``."""
     if cfg.csi_head is not None:

@@ -77,7 +77,7 @@ def test_scirl_on_full_coverage_recovers_a_good_reward() -> None:
 def test_scirl_monte_carlo_and_state_action_features_learn() -> None:
     batch, g = problem(0, horizon=50)
     t_uniform = normalized_error(g.mdp, uniform_policy(100, 5)).item()  # 0.78
-    for kwargs in ({"mu": "mc"}, {"reward_features": "state-action"}):
+    for kwargs in ({"expert_mu": "monte-carlo"}, {"reward_features": "state-action"}):
         result = SCIRLTrainer(features=TabularFeatures(100), steps=100, **kwargs).fit(batch)
         t = normalized_error_of_reward(g.mdp, result.reward).item()
         assert t < t_uniform / 2, kwargs  # measured 0.26 (mc) and 0.17 (state-action)

@@ -219,8 +219,8 @@ def test_implicit_fit_matches_dense(problem, algo, known, basis, kind) -> None:
 
 @pytest.mark.parametrize("kind", ["state", "state-action"])
 def test_scirl_monte_carlo_sparse_table_bit_for_bit(problem, kind) -> None:
-    t_dense, dense = _fit("scirl", "tabular", kind, True, False, problem, mu="mc")
-    t_impl, impl = _fit("scirl", "tabular", kind, True, True, problem, mu="mc")
+    t_dense, dense = _fit("scirl", "tabular", kind, True, False, problem, expert_mu="monte-carlo")
+    t_impl, impl = _fit("scirl", "tabular", kind, True, True, problem, expert_mu="monte-carlo")
     assert torch.equal(t_impl.mu_expert, t_dense.mu_expert)
     states = torch.arange(100)
     assert torch.equal(impl.score.mu(states), dense.score.mu(states))

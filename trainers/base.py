@@ -26,7 +26,7 @@ import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, TypedDict, Unpack
 
 import numpy as np
 import torch
@@ -146,6 +146,43 @@ class NormalizedSubgradient(torch.optim.Optimizer):
                     if p.grad is not None:
                         p.add_(p.grad, alpha=-alpha / float(norm))
         self.t += 1
+
+
+class TrainerOptions(TypedDict, total=False):
+    """The options every trainer takes (:class:`Trainer`); a subclass passes them on as
+    ``**kwargs: Unpack[TrainerOptions]``."""
+
+    seed: int
+    device: torch.device | str
+    logger: RunLogger | None
+    progress: bool | None
+
+
+class LoopOptions(TrainerOptions, total=False):
+    """:class:`GradientTrainer`'s loop options besides its constraints (each subclass states
+    the constraints it adds), with :class:`TrainerOptions`."""
+
+    score: ScoreFunction | None
+    steps: int | None
+    optimizer: OptimizerName | None
+    lr: float | None
+    weight_decay: float | None
+    batch_size: int | None
+    margin: float
+    patience: int | None
+    eval_every: int
+    log_every: int
+
+
+class BoostOptions(TrainerOptions, total=False):
+    """Boosted RCAL's loop options (it sets its own score, steps and optimisation), with
+    :class:`TrainerOptions`."""
+
+    batch_size: int | None
+    margin: float
+    patience: int | None
+    eval_every: int
+    log_every: int
 
 
 class Trainer:
@@ -344,7 +381,7 @@ class GradientTrainer(Trainer):
         patience: int | None = None,
         eval_every: int = 50,
         log_every: int = 10,
-        **kwargs: Any,
+        **kwargs: Unpack[TrainerOptions],
     ) -> None:
         super().__init__(**kwargs)
         defaults = optim_defaults(score)

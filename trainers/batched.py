@@ -64,7 +64,7 @@ def batchable(trainer: Trainer) -> bool:
     if trainer.patience is not None or trainer.logger.enabled:
         return False
     if type(trainer) is SCIRLTrainer and (
-        trainer.mu_kind != "lstd" or any(callable(w) or w != 0 for _, w in trainer.constraints)
+        trainer.expert_mu != "lstd" or any(callable(w) or w != 0 for _, w in trainer.constraints)
     ):
         return False  # the program's SCIRL is the large margin alone
     for constraint, weight in trainer.constraints:

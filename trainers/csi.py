@@ -12,7 +12,7 @@ RCAL followed by a regression-tree head.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
+from typing import Literal, Unpack
 
 import torch
 from sklearn.tree import DecisionTreeRegressor
@@ -22,7 +22,7 @@ from lfd_torch.features import StateActionFeatures, StateFeatures
 from lfd_torch.losses import sampled_bellman_residual
 from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.scores import BoostedScore, MLPScore, greedy_policy_of_score
-from lfd_torch.trainers.base import Batch, FitResult, Trainer, seed_everything
+from lfd_torch.trainers.base import Batch, FitResult, Trainer, TrainerOptions, seed_everything
 
 __all__ = ["RegressionHead", "RidgeHead", "TreeHead", "MLPHead", "CSITrainer", "csi_targets"]
 
@@ -166,9 +166,9 @@ class CSITrainer(Trainer):
         heuristic: bool = True,
         head_kwargs: dict | None = None,
         step1: FitResult | None = None,
-        **kwargs: object,
+        **kwargs: Unpack[TrainerOptions],
     ) -> None:
-        super().__init__(**kwargs)  # type: ignore[arg-type]
+        super().__init__(**kwargs)
         if isinstance(head, str) and head not in ("exact", "ridge", "tree", "mlp"):
             raise ValueError(f"head must be exact, ridge, tree or mlp, got {head!r}")
         if isinstance(head, str) and head != "exact" and features is None:

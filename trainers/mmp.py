@@ -17,11 +17,17 @@ solve). The paper leaves ``lam`` and the step open; the defaults were chosen on 
 from __future__ import annotations
 
 import math
+from typing import Unpack
 
 import torch
 from torch import Tensor
 
-from lfd_torch.trainers.trajectory_matching import Outcome, Problem, TrajectoryMatchingTrainer
+from lfd_torch.trainers.trajectory_matching import (
+    MatchingOptions,
+    MatchingProblem,
+    Outcome,
+    TrajectoryMatchingTrainer,
+)
 
 __all__ = ["MMPTrainer", "expert_loss_table"]
 
@@ -49,25 +55,27 @@ class MMPTrainer(TrajectoryMatchingTrainer):
 
     name = "mmp"
 
-    def __init__(self, *, lam: float = 0.01, step: float = 1.0, **kwargs: object) -> None:
-        super().__init__(**kwargs)  # type: ignore[arg-type]
+    def __init__(
+        self, *, lam: float = 0.01, step: float = 1.0, **kwargs: Unpack[MatchingOptions]
+    ) -> None:
+        super().__init__(**kwargs)
         if lam < 0 or step <= 0:
             raise ValueError(f"need lam >= 0 and step > 0, got lam={lam}, step={step}")
         self.lam, self.step = lam, step
 
-    def start(self, problem: Problem) -> None:
+    def start(self, problem: MatchingProblem) -> None:
         s, a, k = problem.xi_table.shape
         expert = problem.batch.expert
         self.loss = expert_loss_table(expert.states, expert.actions, s, a)
         self.theta = torch.zeros(k, dtype=torch.float64, device=problem.xi_table.device)
 
-    def candidate(self, t: int, problem: Problem) -> Tensor:
+    def candidate(self, t: int, problem: MatchingProblem) -> Tensor:
         return problem.reward(self.theta) + self.loss  # step 1: loss-augmented reward
 
-    def update(self, t: int, policy: Tensor, mu: Tensor, problem: Problem) -> Tensor:
+    def update(self, t: int, policy: Tensor, mu: Tensor, problem: MatchingProblem) -> Tensor:
         g = mu - problem.mu_expert + self.lam * self.theta  # step 2
         self.theta = self.theta - self.step / math.sqrt(t) * g  # step 3
         return mu
 
-    def outcome(self, problem: Problem) -> Outcome:
+    def outcome(self, problem: MatchingProblem) -> Outcome:
         return Outcome(self.theta)

@@ -21,7 +21,11 @@ import math
 import torch
 from torch import Tensor
 
-from lfd_torch.trainers.trajectory_matching import Outcome, Problem, TrajectoryMatchingTrainer
+from lfd_torch.trainers.trajectory_matching import (
+    MatchingProblem,
+    Outcome,
+    TrajectoryMatchingTrainer,
+)
 
 __all__ = ["MWALTrainer"]
 
@@ -31,7 +35,7 @@ class MWALTrainer(TrajectoryMatchingTrainer):
 
     name = "mwal"
 
-    def start(self, problem: Problem) -> None:
+    def start(self, problem: MatchingProblem) -> None:
         lo, hi = float(problem.xi_table.min()), float(problem.xi_table.max())
         if lo < 0 or hi > 1:
             raise ValueError(
@@ -47,19 +51,19 @@ class MWALTrainer(TrajectoryMatchingTrainer):
         self.policies: list[Tensor] = []
         self.mu_sum = torch.zeros_like(self.big_w)
 
-    def candidate(self, t: int, problem: Problem) -> Tensor:
+    def candidate(self, t: int, problem: MatchingProblem) -> Tensor:
         w = self.big_w / self.big_w.sum()  # step 2: a point of the simplex
         self.ws.append(w)
         return problem.reward(w)
 
-    def update(self, t: int, policy: Tensor, mu: Tensor, problem: Problem) -> Tensor:
+    def update(self, t: int, policy: Tensor, mu: Tensor, problem: MatchingProblem) -> Tensor:
         g = ((1 - problem.gamma) * (mu - problem.mu_expert) + 2) / 4
         self.big_w = self.big_w * self.beta**g
         self.policies.append(policy)
         self.mu_sum = self.mu_sum + mu
         return self.mu_sum / t  # mu of the mixture of pi^(1..t)
 
-    def outcome(self, problem: Problem) -> Outcome:
+    def outcome(self, problem: MatchingProblem) -> Outcome:
         n = len(self.policies)
         weights = torch.full((n,), 1.0 / n, dtype=torch.float64, device=self.big_w.device)
         return Outcome(torch.stack(self.ws).mean(0), weights, torch.stack(self.policies))

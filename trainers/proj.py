@@ -20,7 +20,11 @@ import torch
 from torch import Tensor
 
 from lfd_torch.data import uniform_policy
-from lfd_torch.trainers.trajectory_matching import Outcome, Problem, TrajectoryMatchingTrainer
+from lfd_torch.trainers.trajectory_matching import (
+    MatchingProblem,
+    Outcome,
+    TrajectoryMatchingTrainer,
+)
 
 __all__ = ["ProjTrainer"]
 
@@ -30,7 +34,7 @@ class ProjTrainer(TrajectoryMatchingTrainer):
 
     name = "proj"
 
-    def start(self, problem: Problem) -> None:
+    def start(self, problem: MatchingProblem) -> None:
         # step 1: pi^(0) = uniform (a fixed choice of "some policy": deterministic runs)
         s, a, _ = problem.xi_table.shape
         pi0 = uniform_policy(s, a, device=problem.xi_table.device)
@@ -39,11 +43,11 @@ class ProjTrainer(TrajectoryMatchingTrainer):
         self.lam = torch.ones(1, dtype=torch.float64, device=self.mu_bar.device)
         self.best: tuple[float, Tensor, Tensor] | None = None  # (gap, w, lambda)
 
-    def candidate(self, t: int, problem: Problem) -> Tensor:
+    def candidate(self, t: int, problem: MatchingProblem) -> Tensor:
         self.w = problem.mu_expert - self.mu_bar  # step 2
         return problem.reward(self.w)  # step 4 solves it
 
-    def update(self, t: int, policy: Tensor, mu: Tensor, problem: Problem) -> Tensor:
+    def update(self, t: int, policy: Tensor, mu: Tensor, problem: MatchingProblem) -> Tensor:
         # step 6: alpha = (mu - mu_bar)^T (mu_E - mu_bar) / ||mu - mu_bar||^2, in [0, 1]
         d = mu - self.mu_bar
         dd = float(d @ d)
@@ -58,7 +62,7 @@ class ProjTrainer(TrajectoryMatchingTrainer):
             self.best = (gap, self.w, self.lam)
         return self.mu_bar
 
-    def outcome(self, problem: Problem) -> Outcome:
+    def outcome(self, problem: MatchingProblem) -> Outcome:
         assert self.best is not None
         _, w, lam = self.best
         return Outcome(w, lam, torch.stack(self.policies[: len(lam)]))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
+from typing import Unpack
 
 import numpy as np
 import torch
@@ -22,9 +23,11 @@ from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import BoostedScore, ScoreFunction
 from lfd_torch.trainers.base import (
     Batch,
+    BoostOptions,
     ConstraintWeight,
     FitResult,
     GradientTrainer,
+    LoopOptions,
     _improves,
     constraint_weight,
 )
@@ -60,7 +63,7 @@ class RCALTrainer(ClassifTrainer):
         classif_steps: int | None = None,
         extra_constraints: Sequence[tuple[RewardConstraint, ConstraintWeight]] = (),
         warm_start: FitResult | None = None,
-        **kwargs: object,
+        **kwargs: Unpack[LoopOptions],
     ) -> None:
         if lam < 0:
             raise ValueError(f"lam must be >= 0, got {lam}")
@@ -68,7 +71,7 @@ class RCALTrainer(ClassifTrainer):
             raise ValueError("warm_start must be a fitted result with a score function")
         self.warm_start = warm_start
         constraints = [(L1Sparsity(), lam), *extra_constraints]
-        super().__init__(constraints=constraints, **kwargs)  # type: ignore[arg-type]
+        super().__init__(constraints=constraints, **kwargs)
         self.lam = lam
         self.classif_steps = self.steps if classif_steps is None else classif_steps
         if all(not callable(w) and w == 0 for _, w in self.constraints):
@@ -264,14 +267,14 @@ class BoostedRCALTrainer(ClassifTrainer):
         step_scale: float = 1.0,
         extra_constraints: Sequence[tuple[RewardConstraint, ConstraintWeight]] = (),
         reference: bool = False,
-        **kwargs: object,
+        **kwargs: Unpack[BoostOptions],
     ) -> None:
         if lam < 0:
             raise ValueError(f"lam must be >= 0, got {lam}")
         super().__init__(
             constraints=[(L1Sparsity(), lam), *extra_constraints],
             steps=steps,
-            **kwargs,  # type: ignore[arg-type]
+            **kwargs,
         )
         if self.batch_size is not None:
             raise ValueError(

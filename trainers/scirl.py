@@ -10,7 +10,7 @@ actions, which the data never shows, the authors' heuristic ``mu(s, a) = gamma m
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, Unpack
 
 import torch
 from torch import Tensor, nn
@@ -27,7 +27,7 @@ from lfd_torch.losses import large_margin
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import ScoreFunction, greedy_policy_of_score
 from lfd_torch.solvers import RewardFeatureTable
-from lfd_torch.trainers.base import Batch, FitResult, GradientTrainer
+from lfd_torch.trainers.base import Batch, FitResult, GradientTrainer, LoopOptions
 
 __all__ = ["SCIRLTrainer", "SCIRLScore"]
 
@@ -96,7 +96,8 @@ class SCIRLTrainer(GradientTrainer):
 
     Args:
         features: the state basis ``psi`` (tabular or RBF); ``phi = psi ⊗ e_a`` for LSTD-mu.
-        mu: ``lstd`` (LSTD-mu on D_E, ridge ``lstd_ridge``) or ``mc`` (Monte-Carlo sums).
+        expert_mu: ``lstd`` (LSTD-mu on D_E, ridge ``mu_ridge``) or ``monte-carlo`` (Monte-Carlo
+            sums), as the trajectory-matching trainers.
         reward_features: ``state`` (``xi = psi(s)``, SPEC default: R_E is state-only) or
             ``state-action`` (``xi = psi ⊗ e_a``).
         implicit: never build the tables of the size of the basis (LSTD-mu in the sample space,
@@ -112,26 +113,26 @@ class SCIRLTrainer(GradientTrainer):
         self,
         *,
         features: StateFeatures,
-        mu: Literal["lstd", "mc"] = "lstd",
+        expert_mu: Literal["lstd", "monte-carlo"] = "lstd",
         reward_features: Literal["state", "state-action"] = "state",
-        lstd_ridge: float = 0.1,
+        mu_ridge: float = 0.1,
         implicit: bool | None = None,
-        **kwargs: object,
+        **kwargs: Unpack[LoopOptions],
     ) -> None:
-        super().__init__(**kwargs)  # type: ignore[arg-type]
+        super().__init__(**kwargs)
         if self.batch_size is not None:
             raise ValueError(
                 "SCIRL trains full batch (its classifier features are computed once for all of "
                 "D_E); pass batch_size=None"
             )
-        if mu not in ("lstd", "mc"):
-            raise ValueError(f"mu must be 'lstd' or 'mc', got {mu!r}")
+        if expert_mu not in ("lstd", "monte-carlo"):
+            raise ValueError(f"expert_mu must be 'lstd' or 'monte-carlo', got {expert_mu!r}")
         if reward_features not in ("state", "state-action"):
             raise ValueError(
                 f"reward_features must be 'state' or 'state-action', got {reward_features!r}"
             )
-        self.features, self.mu_kind = features, mu
-        self.reward_features, self.lstd_ridge = reward_features, lstd_ridge
+        self.features, self.expert_mu = features, expert_mu
+        self.reward_features, self.mu_ridge = reward_features, mu_ridge
         self.implicit = implicit
         self.classifier_features: Tensor | None = None
 
@@ -160,12 +161,14 @@ class SCIRLTrainer(GradientTrainer):
             | _MonteCarloTable
             | _SparseMonteCarloTable
         )
-        if self.mu_kind == "lstd":
-            mu_fn = lstd_mu(d_e, phi, xi, batch.gamma, ridge=self.lstd_ridge, dual=self.implicit)
+        if self.expert_mu == "lstd":
+            mu_fn = lstd_mu(d_e, phi, xi, batch.gamma, ridge=self.mu_ridge, dual=self.implicit)
             mu_expert = mu_fn(d_e.states, d_e.actions)  # [N, k]
         else:
             if batch.n_states is None:
-                raise ValueError("Monte-Carlo mu needs tabular (integer) states; use mu='lstd'")
+                raise ValueError(
+                    "Monte-Carlo mu needs tabular (integer) states; use expert_mu='lstd'"
+                )
             mu_expert = monte_carlo_mu(d_e, xi, batch.gamma)
             table = (
                 _SparseMonteCarloTable

@@ -21,7 +21,7 @@ or ``psi(s) ⊗ e_a``; ``psi`` is the run's basis, also used by LSPI and LSTD-mu
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, Required, Unpack
 
 import torch
 from torch import Tensor, nn
@@ -31,12 +31,12 @@ from lfd_torch.data import Transitions
 from lfd_torch.features import StateActionFeatures, StateFeatures, tabled
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.solvers import ExactSolver, LSPISolver, RewardFeatureTable, Solver
-from lfd_torch.trainers.base import Batch, FitResult, Trainer
+from lfd_torch.trainers.base import Batch, FitResult, Trainer, TrainerOptions
 
 __all__ = [
     "RewardFeatureKind",
     "ExpertMuMethod",
-    "Problem",
+    "MatchingProblem",
     "Outcome",
     "TrajectoryMatchingRun",
     "TrajectoryMatchingTrainer",
@@ -115,7 +115,7 @@ def expert_feature_expectations(
 
 
 @dataclass
-class Problem:
+class MatchingProblem:
     """What the algorithm's hooks see: the solver, ``xi`` over all pairs ``[S, A, k]`` (a
     tensor, or for large problems a :class:`~lfd_torch.solvers.RewardFeatureTable` with the same
     ``shape``, ``device``, ``min()`` and ``max()``), the expert's ``mu_E(rho)`` ``[k]``, the data
@@ -158,6 +158,21 @@ class TrajectoryMatchingRun:
     outcome: Outcome | None = None
 
 
+class MatchingOptions(TrainerOptions, total=False):
+    """:class:`TrajectoryMatchingTrainer`'s options, which Proj, MWAL and MMP pass on."""
+
+    features: Required[StateFeatures]
+    n_iterations: int
+    reward_features: RewardFeatureKind
+    expert_mu: ExpertMuMethod
+    expert_policy: Tensor | None
+    lspi_ridge: float
+    mu_ridge: float
+    lspi_tol: float
+    lspi_max_iter: int
+    implicit: bool | None
+
+
 class TrajectoryMatchingTrainer(Trainer):
     """Base class of Proj, MWAL and MMP: exactly ``n_iterations`` solves of candidate rewards.
 
@@ -193,9 +208,9 @@ class TrajectoryMatchingTrainer(Trainer):
         lspi_tol: float = 1e-2,
         lspi_max_iter: int = 30,
         implicit: bool | None = None,
-        **kwargs: object,
+        **kwargs: Unpack[TrainerOptions],
     ) -> None:
-        super().__init__(**kwargs)  # type: ignore[arg-type]
+        super().__init__(**kwargs)
         if n_iterations < 1:
             raise ValueError(f"n_iterations must be >= 1, got {n_iterations}")
         if reward_features not in ("state", "state-action"):
@@ -219,19 +234,19 @@ class TrajectoryMatchingTrainer(Trainer):
         self.last_run: TrajectoryMatchingRun | None = None
 
     # ------------------------------------------------------------------ hooks
-    def start(self, problem: Problem) -> None:
+    def start(self, problem: MatchingProblem) -> None:
         """Initialise the algorithm's state before the first solve."""
 
-    def candidate(self, t: int, problem: Problem) -> Tensor:
+    def candidate(self, t: int, problem: MatchingProblem) -> Tensor:
         """The reward table ``[S, A]`` to solve at step ``t`` (1-based)."""
         raise NotImplementedError
 
-    def update(self, t: int, policy: Tensor, mu: Tensor, problem: Problem) -> Tensor:
+    def update(self, t: int, policy: Tensor, mu: Tensor, problem: MatchingProblem) -> Tensor:
         """Take in step ``t``'s policy and its ``mu^pi(rho)``; return the feature expectations
         of the current output (the mixture's for Proj and MWAL)."""
         raise NotImplementedError
 
-    def outcome(self, problem: Problem) -> Outcome:
+    def outcome(self, problem: MatchingProblem) -> Outcome:
         """The final ``theta`` (and mixture)."""
         raise NotImplementedError
 
@@ -239,7 +254,7 @@ class TrajectoryMatchingTrainer(Trainer):
     def build_score(self, batch: Batch, mdp: TabularMDP | None) -> None:
         return None  # nothing to optimise by gradient: the work is in finish
 
-    def problem(self, batch: Batch, mdp: TabularMDP | None) -> Problem:
+    def problem(self, batch: Batch, mdp: TabularMDP | None) -> MatchingProblem:
         """The setting's solver and ``mu_E``: exact with the model, LSPI / LSTD-mu without."""
         n_states = batch.n_states or (mdp.n_states if mdp is not None else None)
         if n_states is None:
@@ -284,7 +299,7 @@ class TrajectoryMatchingTrainer(Trainer):
                 ridge=self.mu_ridge,
                 dual=dual,
             )
-        return Problem(solver, xi_table, mu_e, batch)
+        return MatchingProblem(solver, xi_table, mu_e, batch)
 
     def finish(self, score: nn.Module | None, batch: Batch, mdp: TabularMDP | None) -> FitResult:
         problem = self.problem(batch, mdp)

@@ -6,6 +6,8 @@ leaf's expert samples that took it, so the greedy set is the leaf's majority vot
 
 from __future__ import annotations
 
+from typing import Unpack
+
 import numpy as np
 import torch
 from sklearn.tree import DecisionTreeClassifier
@@ -14,7 +16,7 @@ from torch import Tensor, nn
 from lfd_torch.features import StateFeatures
 from lfd_torch.mdp import TabularMDP
 from lfd_torch.scores import ScoreFunction
-from lfd_torch.trainers.base import Batch, Trainer, as_numpy
+from lfd_torch.trainers.base import Batch, Trainer, TrainerOptions, as_numpy
 from lfd_torch.trees import TensorTree, tree_state
 
 __all__ = ["TreeScore", "TreeTrainer"]
@@ -104,9 +106,13 @@ class TreeTrainer(Trainer):
     name = "tree"
 
     def __init__(
-        self, *, features: StateFeatures, tree_kwargs: dict | None = None, **kwargs: object
+        self,
+        *,
+        features: StateFeatures,
+        tree_kwargs: dict | None = None,
+        **kwargs: Unpack[TrainerOptions],
     ) -> None:
-        super().__init__(**kwargs)  # type: ignore[arg-type]
+        super().__init__(**kwargs)
         self.features = features
         self.tree_kwargs = dict(tree_kwargs or {})
 
