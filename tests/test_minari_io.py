@@ -47,6 +47,7 @@ def _raw_episodes(dataset_id: str) -> list[Any]:
 
 
 # --------------------------------------------------------------------------- DataCollector
+@pytest.mark.integration
 def test_load_dataset_made_by_minari_data_collector(root: Path) -> None:
     pytest.importorskip("jax")  # DataCollector needs minari[create]
     # max_episode_steps=12: random CartPole episodes both terminate (pole falls) and truncate

@@ -18,6 +18,9 @@ from pathlib import Path
 
 import pytest
 
+# a wheel built and installed into folders of their own: in CI, not in the default run
+pytestmark = pytest.mark.integration
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

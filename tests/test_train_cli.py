@@ -31,6 +31,7 @@ FAST = [
 ]
 
 
+@pytest.mark.integration
 def test_default_job_by_subprocess_writes_a_complete_run_directory(tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = subprocess.run(

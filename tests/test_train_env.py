@@ -262,6 +262,7 @@ def test_force_replaces_a_run_and_the_directory_follows_the_umask(tmp_path: Path
     assert (out.stat().st_mode & 0o777) == 0o777 & ~umask
 
 
+@pytest.mark.integration
 def test_sigterm_removes_the_hidden_run_directory(tmp_path: Path) -> None:
     import signal
     import subprocess

@@ -116,6 +116,7 @@ def test_transfer_needs_a_garnet(tmp_path: Path, capsys) -> None:
     assert rc == 2 and "must be in [0, 1)" in capsys.readouterr().err
 
 
+@pytest.mark.integration
 def test_a_transfer_sweep_scores_every_output_on_both_targets() -> None:
     """``--figure transfer`` (docs/spec.md section 9): each record's ``T_transfer`` (Garnet
     p + 10,000's successors) and ``T_gamma`` (discount 0.99) equal a dense recomputation from the

@@ -10,11 +10,11 @@ tabular problem depends on the counts only).
 Each problem's result is the one :meth:`Trainer.fit` gives, to rounding: the same objective per
 problem (summed in another order), the same subgradients (torch's ``amax`` splits the gradient
 evenly among tied maxima in both), the same step ``alpha_t g / ||g||`` with each problem's own
-norm, the same best-iterate rule. ``tests/test_batched.py`` checks it against :meth:`fit`. A
-normalised subgradient amplifies rounding where the criterion has kinks at exact zeros: linear
-RCAL's sampled penalty ``|r_j|``, where a rounding difference turns a subgradient 0 into +-1, so
-its path may part from :meth:`fit`'s after some steps (docs/benchmarks.md: 7 of 84 figure-8
-records moved).
+norm, the same best-iterate rule. ``tests/trainers/test_batched.py`` checks it against
+:meth:`fit`. A normalised subgradient amplifies rounding where the criterion has kinks at
+exact zeros: linear RCAL's sampled penalty ``|r_j|``, where a rounding difference turns a
+subgradient 0 into +-1, so its path may part from :meth:`fit`'s after some steps
+(docs/benchmarks.md: 7 of 84 figure-8 records moved).
 
 What runs batched: :class:`~lfd_torch.trainers.classif.ClassifTrainer` and
 :class:`~lfd_torch.trainers.rcal.RCALTrainer` with a :class:`~lfd_torch.scores.LinearScore`,

@@ -115,8 +115,8 @@ class _Criterion:
     gradient the operations autograd's backward of them runs, in the order it runs them (the
     ``1/n`` of each mean, ``sgn`` for ``|.|``, the even split of ``amax``'s gradient among tied
     maxima, index accumulation in row order, the contributions to ``q`` summed in the engine's
-    order): the same numbers, bit for bit, as ``torch.autograd.grad`` (``tests/test_boost_fast``
-    checks it), without building a graph each round.
+    order): the same numbers, bit for bit, as ``torch.autograd.grad``
+    (``tests/trainers/test_boost_fast.py`` checks it), without building a graph each round.
     """
 
     def __init__(

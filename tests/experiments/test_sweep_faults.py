@@ -18,7 +18,7 @@ from lfd_torch.experiments import Sweep, run_sweep
 from lfd_torch.experiments.__main__ import main
 from lfd_torch.experiments.runner import LOCK_FILE, SweepLocked
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 # one figure, one cheap learner, two units (data sets) of one H_E: a sweep of about a second
 ARGS = [

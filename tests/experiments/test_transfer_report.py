@@ -118,6 +118,7 @@ def test_report_of_a_transfer_sweep_and_of_another(tmp_path: Path) -> None:
     assert not set(TRANSFER_COLUMNS) & set(header)
 
 
+@pytest.mark.integration
 def test_figure_transfer_end_to_end(tmp_path: Path, monkeypatch) -> None:
     from lfd_torch.experiments.__main__ import main
 

@@ -10,12 +10,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from lfd_torch.experiments.aggregate import load_records
 from lfd_torch.experiments.runner import Unit, run_unit
 
-PAPER = Path(__file__).resolve().parents[1] / "docs" / "figures" / "paper-v1"
+PAPER = Path(__file__).resolve().parents[2] / "docs" / "figures" / "paper-v1"
 
 
+@pytest.mark.integration
 def test_a_committed_unit_recomputes_exactly() -> None:
     import importlib.util
 

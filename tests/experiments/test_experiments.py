@@ -46,6 +46,7 @@ def test_records_one_per_algorithm_h_and_unit(tmp_path: Path) -> None:
     assert records(again.path) == rows
 
 
+@pytest.mark.integration
 def test_same_arguments_same_numbers_and_parallel_equals_serial(tmp_path: Path) -> None:
     a = run_sweep(TINY, tmp_path / "a", workers=1, progress=False)
     b = run_sweep(TINY, tmp_path / "b", workers=2, progress=False)
@@ -84,6 +85,7 @@ def test_a_different_sweep_is_refused_unless_forced(tmp_path: Path) -> None:
     )
 
 
+@pytest.mark.integration
 def test_a_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path: Path) -> None:
     sweep = Sweep(
         **{
@@ -126,6 +128,7 @@ def test_a_truncated_last_line_is_dropped_with_its_unit(tmp_path: Path) -> None:
     assert records(again.path) == full
 
 
+@pytest.mark.integration
 def test_ray_backend_gives_the_local_records(tmp_path: Path) -> None:
     ray = pytest.importorskip("ray", reason="ray is not installed (pip install -e '.[ray]')")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
@@ -239,12 +242,13 @@ def test_a_resumed_sweep_records_its_code_and_warns_when_it_changed(
     assert commits == ["0123456789ab", code_version()]
 
 
+@pytest.mark.integration
 def test_check_records_script_recomputes_units(tmp_path: Path) -> None:
     """scripts/check_records.py: a stored unit recomputes to the same records (exit 0); an
     edited record is caught (exit 1); a unit not run is exit 2."""
     run_sweep(TINY, tmp_path, workers=1, progress=False)
     script = [sys.executable, "scripts/check_records.py", str(tmp_path)]
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     ok = subprocess.run([*script, "--unit", "7,1,0"], cwd=root, capture_output=True, text=True)
     assert ok.returncode == 0 and "the same" in ok.stdout, ok.stderr
     lines = (tmp_path / "results.jsonl").read_text().splitlines()
@@ -338,7 +342,7 @@ def test_the_paper_v1_preset_keeps_the_hash_of_the_committed_paper_run() -> None
     """A change to ``Sweep`` that moved this hash would make the committed records unresumable."""
     from lfd_torch.experiments import PRESETS
 
-    meta = json.loads((Path(__file__).parents[1] / "docs/figures/paper-v1/sweep.json").read_text())
+    meta = json.loads((Path(__file__).parents[2] / "docs/figures/paper-v1/sweep.json").read_text())
     paper = Sweep(**PRESETS["paper-v1"])
     assert paper.to_json() == meta["sweep"]
     assert paper.config_hash() == meta["hash"]

@@ -79,11 +79,12 @@ SMALL += ["--eval-episodes", "3", "--no-progress", "--nonexpert-trajectories", "
 
 @pytest.fixture
 def repo(monkeypatch) -> Path:
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     monkeypatch.chdir(root)
     return root
 
 
+@pytest.mark.integration
 def test_a_null_change_gives_the_tasks_returns(repo: Path, tmp_path: Path) -> None:
     """``gravity`` 9.8 is CartPole's own: the policy's returns there are the task's, seed for
     seed; a stronger gravity moves them."""
