@@ -468,3 +468,15 @@ def test_each_figure_gives_its_learners_the_specs_setting(
         assert (cfg.score == "boosted") is (name in ("RCAL", "CSI")), name
         assert cfg.boost_depth == 9, name  # the sweep's depth reaches boosted RCAL
     assert by_algo["CSI"]["cfg"].csi_head == ("exact" if known else "tree")
+
+
+def test_a_transfer_sweep_runs_garnet_by_garnet_through_its_figures() -> None:
+    """A transfer sweep stopped at any point covers the same Garnets in both settings."""
+    from lfd_torch.experiments.runner import Unit, units_of
+
+    base = {**TINY.to_json(), "figures": (8, 7), "n_garnets": 2, "n_datasets": 2}
+    keys = [u.key for u in units_of(Sweep(**{**base, "transfer": True}))]
+    assert keys == [(f, p, q) for p in (0, 1) for f in (7, 8) for q in (0, 1)]
+    plain = [u.key for u in units_of(Sweep(**base))]
+    assert plain == [(f, p, q) for f in (7, 8) for p in (0, 1) for q in (0, 1)]
+    assert Unit(7, 0, 0).key == (7, 0, 0)
