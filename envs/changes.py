@@ -43,47 +43,62 @@ def numeric_attributes(env: Any) -> list[str]:
     )
 
 
+def _constructor_arguments(cls: type) -> set[str]:
+    """The named parameters of ``cls``'s constructor (not ``*args`` / ``**kwargs``)."""
+    try:
+        params = inspect.signature(cls).parameters.values()
+    except (TypeError, ValueError):
+        return set()
+    return {p.name for p in params if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)}
+
+
 def make_changed_env(env_id: str, changes: Mapping[str, Any], **make_kwargs: Any) -> Any:
     """``gymnasium.make(env_id, **make_kwargs)`` with ``changes`` applied (module docstring)."""
     import gymnasium as gym
 
     if not isinstance(changes, Mapping) or not changes:
         raise ValueError("a change of dynamics is a non-empty JSON object of names and values")
-    entry = gym.spec(env_id).entry_point
-    cls = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
-    try:
-        params = set(inspect.signature(cls).parameters) if callable(cls) else set()
-    except (TypeError, ValueError):
-        params = set()
-    made = {k: v for k, v in changes.items() if k in params}  # constructor arguments: any value
-    for key, value in changes.items():
-        if key in made:
-            continue
-        if isinstance(value, bool) or not isinstance(value, numbers.Real):
-            raise ValueError(f"{key}: an attribute takes a number, got {value!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"{key}: an attribute takes a finite number, got {value}")
-    env = gym.make(env_id, **{**make_kwargs, **made})
+    env = gym.make(env_id, **make_kwargs)
     base = env.unwrapped
+    params = _constructor_arguments(type(base))
+    made = {k: v for k, v in changes.items() if k in params}  # constructor arguments: any value
+    if made:  # made again with them (gym.make raises for a value the env refuses)
+        env.close()
+        env = gym.make(env_id, **{**make_kwargs, **made})
+        base = env.unwrapped
+    rest = {k: v for k, v in changes.items() if k not in made}
+    if rest and hasattr(base, "P"):
+        env.close()
+        raise ValueError(
+            f"{env_id} builds its transition table P when it is made, so setting "
+            f"{', '.join(rest)} would change nothing; change it through constructor arguments "
+            f"({', '.join(sorted(params)) or 'it takes none'})"
+        )
     derived, rederive = DERIVED.get(type(base).__name__, ((), None))
-    settable = numeric_attributes(env)
-    for key, value in changes.items():
-        if key in made:
-            continue
+    settable = [a for a in numeric_attributes(env) if a not in derived]
+    for key, value in rest.items():
+        problem = None
         if key in derived:
-            env.close()
-            raise ValueError(
+            problem = (
                 f"{key} of {type(base).__name__} is derived from other attributes; change those "
-                f"instead (settable: {', '.join(a for a in settable if a not in derived)})"
+                "instead"
             )
-        if key not in settable:
+        elif key not in settable:
+            problem = f"{env_id} has no numeric attribute or constructor argument {key!r}"
+        elif isinstance(value, bool) or not isinstance(value, numbers.Real):
+            problem = f"{key}: an attribute takes a number, got {value!r}"
+        elif not math.isfinite(value):
+            problem = f"{key}: an attribute takes a finite number, got {value}"
+        elif isinstance(getattr(base, key), numbers.Integral) and value != int(value):
+            problem = f"{key}: an integer attribute, got {value}"
+        if problem is not None:
             env.close()
             raise ValueError(
-                f"{env_id} has no numeric attribute or constructor argument {key!r}; it has "
-                f"{', '.join(a for a in settable if a not in derived)}"
+                f"{problem} (attributes: {', '.join(settable) or 'none'}; constructor "
+                f"arguments: {', '.join(sorted(params)) or 'none'})"
             )
         old = getattr(base, key)
-        setattr(base, key, float(value) if isinstance(old, float) else value)
+        setattr(base, key, float(value) if isinstance(old, float) else int(value))
     if rederive is not None:
         rederive(base)
     return env

@@ -338,6 +338,12 @@ def make_problem(cfg: TrainConfig) -> Problem:
             seed=cfg.transfer_seed, gamma=cfg.transfer_gamma
         )
     if cfg.transfer_env_kwargs.strip():
+        if problem.obs_dim is None:
+            raise UsageError(
+                f"--transfer-env-kwargs scores a run on a task with vector observations; {cfg.env}"
+                " has tabular states (a tabular env's dynamics are set when it is made: change "
+                "them with --env-kwargs and --demos of that env)"
+            )
         problem.transfer_env = make_transfer_env(cfg)
     return problem
 
@@ -718,12 +724,13 @@ def _scored(
         # the reward scored without a model: re-optimised by an RL agent, its true return
         from lfd_torch.rewards import reoptimise
 
-        start = time.perf_counter()
+        seconds = 0.0  # DQN's training, on each env
         # on the task, then (--transfer-env-kwargs) on the changed dynamics: a new agent there
         where = [("reward_return", lambda: make_env(cfg), problem.env)]
         if problem.transfer_env is not None:
             where.append(("transfer_reward_return", lambda: make_transfer_env(cfg), None))
         for key, make, env in where:
+            start = time.perf_counter()
             agent = reoptimise(
                 make,
                 result.reward_model,
@@ -732,6 +739,7 @@ def _scored(
                 gamma=cfg.gamma,  # the discount the reward was learned for
                 seed=cfg.seed,
             )
+            seconds += time.perf_counter() - start
             target = problem.transfer_env if env is None else env
             start_action = int(target.action_space.start)
 
@@ -741,7 +749,7 @@ def _scored(
             returns = rollout_returns(target, agent_act, cfg.eval_episodes, eval_seed(cfg))
             metrics[f"{key}_mean"] = float(returns.mean())
             metrics[f"{key}_std"] = float(returns.std())
-        metrics["rl_seconds"] = time.perf_counter() - start
+        metrics["rl_seconds"] = seconds
     return metrics
 
 

@@ -168,18 +168,39 @@ def test_csi_heads_other_than_mlp_are_refused_on_observations(demos: Path, tmp_p
     assert rc == 2 and "CSI's reward is the MLP head" in err and not (tmp_path / "r").exists()
 
 
-def test_reoptimise_on_unchanged_dynamics_repeats_the_tasks_numbers(
-    demos: Path, tmp_path: Path
+def test_reoptimise_trains_a_second_agent_on_the_changed_dynamics(
+    demos: Path, tmp_path: Path, monkeypatch
 ) -> None:
-    """``--transfer-env-kwargs`` re-optimises the reward a second time, on the changed env; with
-    CartPole's own gravity the second agent is the first, seed for seed, and so are the IL
-    policy's returns."""
-    pytest.importorskip("stable_baselines3")
+    """With ``--transfer-env-kwargs`` the reward is re-optimised twice: on the task, then on the
+    changed env (a weaker push), each agent scored on the env it was trained on. A stand-in for
+    DQN records the env it is given and always pushes left, which tips the pole later when
+    the push is weaker."""
+    import lfd_torch.rewards as rewards
+
+    made = []
+
+    class Left:
+        def predict(self, obs, deterministic=True):
+            return np.array(0), None
+
+    def fake(make_env, model, **kwargs):
+        made.append(make_env().unwrapped.force_mag)
+        return Left()
+
+    monkeypatch.setattr(rewards, "reoptimise", fake)
     out = tmp_path / "r"
-    flags = ["--algo", "csi", "--rl-steps", "300", "--eval-episodes", "2"]
-    flags += ["--transfer-env-kwargs", '{"gravity": 9.8}', "--out", str(out)]
+    flags = ["--algo", "csi", "--eval-episodes", "3", "--out", str(out)]
+    flags += ["--transfer-env-kwargs", '{"force_mag": 2.0}']
     assert train.main(["--demos", str(demos), *FAST, *flags]) == 0
     m = json.loads((out / "metrics.json").read_text())
-    assert m["transfer_reward_return_mean"] == m["reward_return_mean"]
-    assert m["transfer_reward_return_std"] == m["reward_return_std"]
-    assert m["transfer_return_mean"] == m["return_mean"]
+    assert made == [10.0, 2.0]
+
+    def left_returns(force_mag: float) -> float:
+        env = gymnasium.make("CartPole-v1")
+        env.unwrapped.force_mag = force_mag
+        returns = train.rollout_returns(env, lambda obs: 0, 3, 1_000_000)
+        return float(returns.mean())
+
+    assert m["reward_return_mean"] == left_returns(10.0)
+    assert m["transfer_reward_return_mean"] == left_returns(2.0)
+    assert m["transfer_reward_return_mean"] > m["reward_return_mean"]

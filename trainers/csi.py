@@ -12,7 +12,10 @@ RCAL followed by a regression-tree head.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal, Unpack
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:  # annotations only (3.11's typing has them; 3.10 is supported)
+    from typing_extensions import Unpack
 
 import torch
 from sklearn.tree import DecisionTreeRegressor

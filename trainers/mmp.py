@@ -17,7 +17,10 @@ solve). The paper leaves ``lam`` and the step open; the defaults were chosen on 
 from __future__ import annotations
 
 import math
-from typing import Unpack
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # annotations only (3.11's typing has them; 3.10 is supported)
+    from typing_extensions import Unpack
 
 import torch
 from torch import Tensor

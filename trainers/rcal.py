@@ -12,7 +12,10 @@ from __future__ import annotations
 import copy
 import math
 from collections.abc import Sequence
-from typing import Unpack
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # annotations only (3.11's typing has them; 3.10 is supported)
+    from typing_extensions import Unpack
 
 import numpy as np
 import torch

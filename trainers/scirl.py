@@ -10,7 +10,10 @@ actions, which the data never shows, the authors' heuristic ``mu(s, a) = gamma m
 
 from __future__ import annotations
 
-from typing import Literal, Unpack
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:  # annotations only (3.11's typing has them; 3.10 is supported)
+    from typing_extensions import Unpack
 
 import torch
 from torch import Tensor, nn

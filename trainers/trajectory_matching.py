@@ -21,7 +21,10 @@ or ``psi(s) ⊗ e_a``; ``psi`` is the run's basis, also used by LSPI and LSTD-mu
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Required, Unpack
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:  # annotations only (3.11's typing has them; 3.10 is supported)
+    from typing_extensions import Required, Unpack
 
 import torch
 from torch import Tensor, nn

@@ -6,7 +6,10 @@ leaf's expert samples that took it, so the greedy set is the leaf's majority vot
 
 from __future__ import annotations
 
-from typing import Unpack
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # annotations only (3.11's typing has them; 3.10 is supported)
+    from typing_extensions import Unpack
 
 import numpy as np
 import torch

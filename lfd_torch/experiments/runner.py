@@ -188,10 +188,10 @@ RUN_ORDER = (7, 9, 8, 10, 6)
 
 def units_of(sweep: Sweep) -> list[Unit]:
     """Every unit of ``sweep`` in run order: figure by figure (:data:`RUN_ORDER`), then Garnet
-    by Garnet, so the units done at any time cover whole figures and whole Garnets. A transfer
-    sweep compares its settings Garnet by Garnet: it runs Garnet by Garnet, each Garnet's
-    figures one after the other, so the units done at any time cover the same Garnets in every
-    figure."""
+    by Garnet, so the units done at any time cover whole figures and whole Garnets (up to the
+    units in flight). A transfer sweep compares its settings Garnet by Garnet: it runs Garnet by
+    Garnet, each Garnet's figures one after the other, so the units done cover the same Garnets
+    in every figure (up to the last Garnet and the units in flight)."""
     figures = sorted(sweep.figures, key=lambda f: (RUN_ORDER + (f,)).index(f))
     if sweep.transfer:
         return [

@@ -55,7 +55,7 @@ def test_a_changed_cartpole_step_follows_the_equations(changes) -> None:
 @pytest.mark.parametrize(
     ("changes", "says"),
     [
-        ({"pole": 1.0}, "no numeric attribute or constructor argument 'pole'; it has force_mag"),
+        ({"pole": 1.0}, r"argument 'pole' \(attributes: force_mag"),
         ({"polemass_length": 1.0}, "derived from other attributes"),
         ({"length": "long"}, "takes a number"),
         ({"length": float("nan")}, "finite"),
