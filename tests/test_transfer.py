@@ -77,6 +77,7 @@ def _t(p: np.ndarray, r: np.ndarray, gamma: float, pi: np.ndarray) -> float:
         ["--algo", "csi", "--no-known-dynamics"],
         ["--algo", "mmp", "--solver-iterations", "3"],
         ["--algo", "proj", "--solver-iterations", "3", "--no-known-dynamics"],
+        ["--algo", "mwal", "--solver-iterations", "3"],
     ],
     ids=lambda f: "-".join(x.lstrip("-") for x in f if x not in ("--solver-iterations", "3")),
 )
@@ -98,6 +99,9 @@ def test_t_transfer_equals_a_dense_recomputation(flags, change, tmp_path: Path) 
     else:
         np.testing.assert_array_equal(ns, source.mdp.next_states.numpy())
         assert gamma == 0.99
+    algo = flags[flags.index("--algo") + 1]
+    # the rule by the learner's family (docs/spec.md section 9), not by what the run wrote
+    assert (out / "reward.npy").exists() is (algo in ("scirl", "csi", "mmp", "proj", "mwal"))
     if (out / "reward.npy").exists():  # IRL: the learned reward re-optimised on the target
         learned = np.load(out / "reward.npy", allow_pickle=False)
         if learned.ndim == 1:
@@ -124,14 +128,16 @@ def test_a_transfer_sweep_scores_every_output_on_both_targets() -> None:
     its policy used as it is (IL); ``T`` is the figure's, as without transfer."""
     from lfd_torch.experiments import Sweep
     from lfd_torch.experiments.runner import Unit, run_unit, unit_config, unit_data
+    from lfd_torch.experiments.transfer import is_irl
 
     base = Sweep(
         figures=(7, 8),
-        algorithms=("Classif", "RCAL-linear", "CSI-linear", "SCIRL", "MMP"),
+        algorithms=("Classif", "Tree", "RCAL", "RCAL-linear", "CSI", "SCIRL", "Proj", "MWAL"),
         h_grid=(5,),
         n_garnets=1,
         n_datasets=1,
         steps=20,
+        boost_steps=5,
         solver_iterations=3,
     )
     sweep = Sweep(**{**base.to_json(), "transfer": True})
@@ -158,6 +164,8 @@ def test_a_transfer_sweep_scores_every_output_on_both_targets() -> None:
         problem = train.garnet_problem(garnet, *unit_data(sweep, unit, garnet, 5), 0.9)
         for row in rows:
             result, _ = train.fit_problem(unit_config(sweep, unit, row["algo"], 5), problem)
+            # the rule by the line's family (docs/spec.md section 9), not by the fit's output
+            assert (result.reward is not None) is is_irl(row["algo"]), row["algo"]
             for key, (p, r, gamma) in dense.items():
                 if result.reward is not None:  # IRL: re-optimised on the target
                     learned = result.reward.numpy().astype(np.float64)

@@ -8,11 +8,12 @@ their prior variants) is scored with its policy as it is; an IRL line (CSI, CSI-
 Proj, MWAL, MMP and their prior variants) with its reward re-optimised exactly on each target.
 
 :func:`check_transfer` answers "does the best IRL reward transfer better than the best IL
-policy, and from which H_E?" for each setting and target: at each H_E the best line of each
-family is the one with the lowest mean score, and the comparison is the paired per-Garnet
-difference ``best IL - best IRL`` with its 95% Garnet-bootstrap interval (as the paper's
-claims, :mod:`lfd_torch.experiments.claims`). :func:`write_transfer_md` writes the table,
-:func:`plot_transfer` the figure.
+policy, and from which H_E?" for each setting and target. At each H_E the best line of each
+family is the one with the lowest mean ``T`` on the source: the line one would pick before the
+task changes, so that the selection does not use the scores it is tested on. The comparison is
+the paired per-Garnet difference ``best IL - best IRL`` of the target's score, with its 95%
+Garnet-bootstrap interval (as the paper's claims, :mod:`lfd_torch.experiments.claims`).
+:func:`write_transfer_md` writes the table, :func:`plot_transfer` the figure.
 """
 
 from __future__ import annotations
@@ -68,9 +69,10 @@ def check_transfer(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
             by_h = []
             for h in sorted({r["H_E"] for r in mine}):
                 at = [r for r in mine if r["H_E"] == h]
-                il = _best([r for r in at if not is_irl(r["algo"])], column)
-                irl = _best([r for r in at if is_irl(r["algo"])], column)
-                if il is None or irl is None:
+                # chosen on the source's T, scored on the target
+                il = _best([r for r in at if not is_irl(r["algo"])], "mean_T")
+                irl = _best([r for r in at if is_irl(r["algo"])], "mean_T")
+                if il is None or irl is None or il.get(column) is None or irl.get(column) is None:
                     continue
                 pair = _paired(
                     il.get("per_garnet", {}).get(key), irl.get("per_garnet", {}).get(key)
@@ -147,11 +149,11 @@ def write_transfer_md(rows: Sequence[dict[str, Any]], path: PathLike) -> Path:
         "(T), the successors of Garnet p + 10,000 (T'), and the source dynamics with the "
         "discount 0.99 (T_gamma). An IL policy is used as it is; an IRL reward is re-optimised "
         "exactly on each target. At each H_E the best line of each family is the one with the "
-        "lowest mean; the difference is T(best IL) - T(best IRL) per Garnet (mean over its data "
-        "sets), with its paired 95% Garnet-bootstrap interval: positive means that the reward "
-        "does better, and an interval that contains 0 is *within noise*. The best of each "
-        f"family is chosen on the same records, which favours the family with more lines "
-        f"(here {n_irl} IRL lines and {n_il} IL lines): read a small difference with care.",
+        "lowest mean T on the source (the line one would pick before the task changes); the "
+        "difference is the target's score of the best IL line minus that of the best IRL line, "
+        "per Garnet (mean over its data sets), with its paired 95% Garnet-bootstrap interval: "
+        "positive means that the reward does better, and an interval that contains 0 is "
+        f"*within noise*. Lines: {n_irl} IRL, {n_il} IL.",
         "",
         "Records: "
         + "; ".join(

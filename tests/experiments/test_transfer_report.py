@@ -14,9 +14,11 @@ from lfd_torch.experiments.aggregate import TRANSFER_COLUMNS, summarize, write_r
 from lfd_torch.experiments.transfer import check_transfer, is_irl
 
 
-def _records(t_prime: dict[tuple[str, int], list[float]]) -> list[dict]:
-    """Figure 7 records, one data set per Garnet: ``T`` 0.5 everywhere, ``T_transfer`` the
-    given per-Garnet values, ``T_gamma`` twice them."""
+def _records(
+    t_prime: dict[tuple[str, int], list[float]], source: dict[str, float] | None = None
+) -> list[dict]:
+    """Figure 7 records, one data set per Garnet: ``T_transfer`` the given per-Garnet values,
+    ``T_gamma`` twice them, ``T`` half of them or ``source[algo]``."""
     out = []
     for (algo, h), values in t_prime.items():
         for p, v in enumerate(values):
@@ -29,7 +31,7 @@ def _records(t_prime: dict[tuple[str, int], list[float]]) -> list[dict]:
                     "H_E": h,
                     "garnet": p,
                     "dataset": 0,
-                    "T": 0.5,
+                    "T": v / 2 if source is None else source[algo],
                     "T_transfer": v,
                     "T_gamma": 2 * v,
                     "seconds": 0.1,
@@ -79,9 +81,24 @@ def test_answers_hand_computed() -> None:
     assert (by_h[50]["il"], by_h[50]["irl"]) == ("Classif", "SCIRL")
     assert by_h[50]["diff"] == pytest.approx(0.4)
     assert entries["T_gamma"]["by_h"][2]["diff"] == pytest.approx(0.8)  # twice T_transfer
-    # T is 0.5 for every line: a tie at every H_E, never an answer
-    assert entries["T"]["answer"] is None
-    assert {b["verdict"] for b in entries["T"]["by_h"]} == {"within noise"}
+    assert entries["T"]["answer"] == 20  # half T_transfer: the same lines, the same verdicts
+    assert entries["T"]["by_h"][1]["diff"] == pytest.approx(0.2)
+
+
+def test_the_lines_compared_are_the_best_on_the_source() -> None:
+    """Tree transfers better than Classif, but Classif is the better IL line on the source: the
+    comparison takes Classif (the line one would pick before the task changes)."""
+    data = {
+        ("Classif", 5): [0.6, 0.7, 0.6],
+        ("Tree", 5): [0.1, 0.15, 0.1],
+        ("SCIRL", 5): [0.3, 0.35, 0.3],
+    }
+    rows = summarize(_records(data, source={"Classif": 0.2, "Tree": 0.4, "SCIRL": 0.3}))
+    entry = next(e for e in check_transfer(rows) if e["score"] == "T_transfer")
+    (b,) = entry["by_h"]
+    assert (b["il"], b["irl"]) == ("Classif", "SCIRL")
+    assert b["diff"] == pytest.approx(np.mean([0.3, 0.35, 0.3]))
+    assert b["verdict"] == "IRL better" and entry["answer"] == 5
 
 
 def test_a_win_that_does_not_last_is_no_answer() -> None:
