@@ -9,8 +9,9 @@ Proj, MWAL, MMP and their prior variants) with its reward re-optimised exactly o
 
 :func:`check_transfer` answers "does the best IRL reward transfer better than the best IL
 policy, and from which H_E?" for each setting and target. At each H_E the best line of each
-family is the one with the lowest mean ``T`` on the source: the line one would pick before the
-task changes, so that the selection does not use the scores it is tested on. The comparison is
+family is the one with the lowest mean ``T`` on the source (the line one would pick before the
+task changes, so that the selection does not use the scores it is tested on), and again the one
+with the lowest mean score on the target (each family at its best there). The comparison is
 the paired per-Garnet difference ``best IL - best IRL`` of the target's score, with its 95%
 Garnet-bootstrap interval (as the paper's claims, :mod:`lfd_torch.experiments.claims`).
 :func:`write_transfer_md` writes the table, :func:`plot_transfer` the figure.
@@ -27,7 +28,15 @@ from typing import Any
 from lfd_torch.atomic import atomic_write_bytes
 from lfd_torch.experiments.claims import _paired
 
-__all__ = ["IRL_LINES", "TARGETS", "is_irl", "check_transfer", "write_transfer_md", "plot_transfer"]
+__all__ = [
+    "IRL_LINES",
+    "TARGETS",
+    "PICKS",
+    "is_irl",
+    "check_transfer",
+    "write_transfer_md",
+    "plot_transfer",
+]
 
 PathLike = str | os.PathLike[str]
 
@@ -52,57 +61,72 @@ def _best(rows: Sequence[dict[str, Any]], column: str) -> dict[str, Any] | None:
     return min(scored, key=lambda r: (r[column], r["algo"])) if scored else None
 
 
+PICKS: dict[str, str] = {
+    "source": "chosen on the source's T",
+    "target": "chosen on the target's score",
+}
+"""How each family's best line is chosen: on the source's ``T`` (the line one would pick
+before the task changes: the choice does not use the scores it is tested on), or on the score
+being compared (each family at its best on the target: an optimistic view of both, which
+favours the family with more lines)."""
+
+
 def check_transfer(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """For each figure and each score of :data:`TARGETS` present: one entry with ``figure``,
-    ``score``, ``answer`` (the smallest H_E from which the best IRL line is better at every
-    larger H_E of the grid, beyond noise; None if there is none) and ``by_h``, a list of
-    ``{"H_E", "il", "irl", "il_T", "irl_T", "diff", "low", "high", "verdict"}`` with ``diff =
-    T(best IL) - T(best IRL)`` per Garnet (positive: the reward does better) and ``verdict`` one
-    of ``"IRL better"``, ``"IL better"``, ``"within noise"`` (the interval contains 0), or
-    ``"untested"`` (fewer than two Garnets with both)."""
+    """For each figure, each score of :data:`TARGETS` present and each way of :data:`PICKS`
+    (only ``source`` for ``T`` itself, where both are one): an entry with ``figure``,
+    ``score``, ``pick``, ``answer`` (the smallest H_E from which the best IRL line is better at
+    every larger H_E of the grid, beyond noise; None if there is none) and ``by_h``, a list of
+    ``{"H_E", "il", "irl", "il_T", "irl_T", "diff", "low", "high", "verdict"}`` with ``diff`` the
+    per-Garnet mean of the score of the best IL line minus that of the best IRL line (positive:
+    the reward does better) and ``verdict`` one of ``"IRL better"``, ``"IL better"``, ``"within
+    noise"`` (the interval contains 0), or ``"untested"`` (fewer than two Garnets with both)."""
     out: list[dict[str, Any]] = []
     for figure in sorted({r["figure"] for r in rows}):
         mine = [r for r in rows if r["figure"] == figure]
         for score, (column, key, _) in TARGETS.items():
             if not any(r.get(column) is not None for r in mine):
                 continue
-            by_h = []
-            for h in sorted({r["H_E"] for r in mine}):
-                at = [r for r in mine if r["H_E"] == h]
-                # chosen on the source's T, scored on the target
-                il = _best([r for r in at if not is_irl(r["algo"])], "mean_T")
-                irl = _best([r for r in at if is_irl(r["algo"])], "mean_T")
-                if il is None or irl is None or il.get(column) is None or irl.get(column) is None:
-                    continue
-                pair = _paired(
-                    il.get("per_garnet", {}).get(key), irl.get("per_garnet", {}).get(key)
-                )
-                verdict = "untested"
-                if pair is not None:
-                    verdict = (
-                        "IRL better"
-                        if pair["low"] > 0
-                        else "IL better"
-                        if pair["high"] < 0
-                        else "within noise"
+            for pick in PICKS if score != "T" else ("source",):
+                chooser = "mean_T" if pick == "source" else column
+                by_h = []
+                for h in sorted({r["H_E"] for r in mine}):
+                    at = [r for r in mine if r["H_E"] == h and r.get(column) is not None]
+                    il = _best([r for r in at if not is_irl(r["algo"])], chooser)
+                    irl = _best([r for r in at if is_irl(r["algo"])], chooser)
+                    if il is None or irl is None:
+                        continue
+                    pair = _paired(
+                        il.get("per_garnet", {}).get(key), irl.get("per_garnet", {}).get(key)
                     )
-                by_h.append(
-                    {
-                        "H_E": h,
-                        "il": il["algo"],
-                        "irl": irl["algo"],
-                        "il_T": il[column],
-                        "irl_T": irl[column],
-                        **(pair or {"diff": il[column] - irl[column], "low": None, "high": None}),
-                        "verdict": verdict,
-                    }
+                    verdict = "untested"
+                    if pair is not None:
+                        verdict = (
+                            "IRL better"
+                            if pair["low"] > 0
+                            else "IL better"
+                            if pair["high"] < 0
+                            else "within noise"
+                        )
+                    fallback = {"diff": il[column] - irl[column], "low": None, "high": None}
+                    by_h.append(
+                        {
+                            "H_E": h,
+                            "il": il["algo"],
+                            "irl": irl["algo"],
+                            "il_T": il[column],
+                            "irl_T": irl[column],
+                            **(pair or fallback),
+                            "verdict": verdict,
+                        }
+                    )
+                answer = None
+                for i in range(len(by_h) - 1, -1, -1):  # the run of wins ending at the top
+                    if by_h[i]["verdict"] != "IRL better":
+                        break
+                    answer = by_h[i]["H_E"]
+                out.append(
+                    {"figure": figure, "score": score, "pick": pick, "answer": answer, "by_h": by_h}
                 )
-            answer = None
-            for i in range(len(by_h) - 1, -1, -1):  # the longest run of wins ending at the top
-                if by_h[i]["verdict"] != "IRL better":
-                    break
-                answer = by_h[i]["H_E"]
-            out.append({"figure": figure, "score": score, "answer": answer, "by_h": by_h})
     return out
 
 
@@ -148,12 +172,14 @@ def write_transfer_md(rows: Sequence[dict[str, Any]], path: PathLike) -> Path:
         "Each output is scored on three MDPs with the source reward R_E: the source Garnet "
         "(T), the successors of Garnet p + 10,000 (T'), and the source dynamics with the "
         "discount 0.99 (T_gamma). An IL policy is used as it is; an IRL reward is re-optimised "
-        "exactly on each target. At each H_E the best line of each family is the one with the "
-        "lowest mean T on the source (the line one would pick before the task changes); the "
-        "difference is the target's score of the best IL line minus that of the best IRL line, "
-        "per Garnet (mean over its data sets), with its paired 95% Garnet-bootstrap interval: "
-        "positive means that the reward does better, and an interval that contains 0 is "
-        f"*within noise*. Lines: {n_irl} IRL, {n_il} IL.",
+        "exactly on each target. At each H_E the best line of each family is chosen in two "
+        "ways: on the source's T (the line one would pick before the task changes, so the "
+        "choice does not use the scores it is tested on), and on the target's score itself "
+        "(each family at its best there: optimistic for both, and more so for the family with "
+        "more lines). The difference is the target's score of the best IL line minus that of "
+        "the best IRL line, per Garnet (mean over its data sets), with its paired 95% "
+        "Garnet-bootstrap interval: positive means that the reward does better, and an "
+        f"interval that contains 0 is *within noise*. Lines: {n_irl} IRL, {n_il} IL.",
         "",
         "Records: "
         + "; ".join(
@@ -161,18 +187,25 @@ def write_transfer_md(rows: Sequence[dict[str, Any]], path: PathLike) -> Path:
         )
         + ".",
         "",
-        "| setting | score | does the best IRL reward do better? |",
-        "| --- | --- | --- |",
+        "Does the best IRL reward do better than the best IL policy?",
+        "",
+        "| setting | score | " + " | ".join(PICKS.values()) + " |",
+        "| --- | --- | --- | --- |",
     ]
-    for e in entries:
+    table = {(e["figure"], e["score"], e["pick"]): e for e in entries}
+    for f, score in dict.fromkeys((e["figure"], e["score"]) for e in entries):
+        cells = [
+            _answer(table[(f, score, pick)]) if (f, score, pick) in table else "(the same)"
+            for pick in PICKS
+        ]
         lines.append(
-            f"| {_setting(rows, e['figure'])} | {e['score']}: {TARGETS[e['score']][2]} "
-            f"| {_answer(e)} |"
+            f"| {_setting(rows, f)} | {score}: {TARGETS[score][2]} | " + " | ".join(cells) + " |"
         )
     for e in entries:
         lines += [
             "",
-            f"## {_setting(rows, e['figure'])}, {e['score']}: {TARGETS[e['score']][2]}",
+            f"## {_setting(rows, e['figure'])}, {e['score']}: {TARGETS[e['score']][2]}; "
+            f"lines {PICKS[e['pick']]}",
             "",
             "| H_E | best IL | best IRL | IL - IRL [95% CI] | verdict |",
             "| --- | --- | --- | --- | --- |",

@@ -68,8 +68,20 @@ def test_answers_hand_computed() -> None:
         ("MMP", 50): [0.25] * 4,
     }
     rows = summarize(_records(data))
-    entries = {e["score"]: e for e in check_transfer(rows)}
-    assert set(entries) == {"T", "T_transfer", "T_gamma"}
+    entries = {(e["score"], e["pick"]): e for e in check_transfer(rows)}
+    assert set(entries) == {
+        ("T", "source"),
+        ("T_transfer", "source"),
+        ("T_transfer", "target"),
+        ("T_gamma", "source"),
+        ("T_gamma", "target"),
+    }
+    # T is half T': both ways pick the same lines
+    assert entries[("T_transfer", "target")] == {
+        **entries[("T_transfer", "source")],
+        "pick": "target",
+    }
+    entries = {score: e for (score, pick), e in entries.items() if pick == "source"}
     e = entries["T_transfer"]
     assert e["answer"] == 20
     by_h = {b["H_E"]: b for b in e["by_h"]}
@@ -94,11 +106,16 @@ def test_the_lines_compared_are_the_best_on_the_source() -> None:
         ("SCIRL", 5): [0.3, 0.35, 0.3],
     }
     rows = summarize(_records(data, source={"Classif": 0.2, "Tree": 0.4, "SCIRL": 0.3}))
-    entry = next(e for e in check_transfer(rows) if e["score"] == "T_transfer")
-    (b,) = entry["by_h"]
+    entries = {e["pick"]: e for e in check_transfer(rows) if e["score"] == "T_transfer"}
+    (b,) = entries["source"]["by_h"]
     assert (b["il"], b["irl"]) == ("Classif", "SCIRL")
     assert b["diff"] == pytest.approx(np.mean([0.3, 0.35, 0.3]))
-    assert b["verdict"] == "IRL better" and entry["answer"] == 5
+    assert b["verdict"] == "IRL better" and entries["source"]["answer"] == 5
+    # chosen on T' itself, Tree is the best IL line, and it transfers better than SCIRL
+    (b,) = entries["target"]["by_h"]
+    assert (b["il"], b["irl"]) == ("Tree", "SCIRL")
+    assert b["diff"] == pytest.approx(np.mean([0.1, 0.15, 0.1]) - np.mean([0.3, 0.35, 0.3]))
+    assert b["verdict"] == "IL better" and entries["target"]["answer"] is None
 
 
 def test_a_win_that_does_not_last_is_no_answer() -> None:
@@ -108,7 +125,11 @@ def test_a_win_that_does_not_last_is_no_answer() -> None:
         ("Classif", 50): [0.1, 0.15, 0.1],
         ("SCIRL", 50): [0.5, 0.6, 0.55],
     }
-    entry = next(e for e in check_transfer(summarize(_records(data))) if e["score"] == "T_transfer")
+    entry = next(
+        e
+        for e in check_transfer(summarize(_records(data)))
+        if (e["score"], e["pick"]) == ("T_transfer", "source")
+    )
     assert entry["answer"] is None
     assert [b["verdict"] for b in entry["by_h"]] == ["IRL better", "IL better"]
 
