@@ -1,0 +1,77 @@
+"""``scripts/import_records.py``: a transfer sweep's records reused by the paper sweep."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from lfd_torch.experiments import Sweep
+from lfd_torch.experiments.runner import run_sweep
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location(
+        "import_records", ROOT / "scripts/import_records.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _rows(path: Path) -> dict:
+    out = {}
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        r.pop("seconds")
+        out[(r["figure"], r["garnet"], r["dataset"], r["algo"], r["H_E"])] = r
+    return out
+
+
+BASE = {
+    "algorithms": ("Classif", "SCIRL"),
+    "h_grid": (5,),
+    "n_garnets": 1,
+    "n_datasets": 2,
+    "steps": 10,
+    "boost_steps": 3,
+    "shared_data": True,
+}
+
+
+@pytest.mark.integration
+def test_imported_units_are_the_ones_the_target_would_compute(tmp_path: Path) -> None:
+    script = _script()
+    src = tmp_path / "transfer"
+    run_sweep(Sweep(figures=(7, 8), transfer=True, **BASE), src, workers=1, progress=False)
+    before = (src / "sweep.json").read_bytes(), (src / "results.jsonl").read_bytes()
+    target = Sweep(figures=(7, 8, 9), **BASE)
+    assert script.import_records(src, tmp_path / "paper", target) == 4  # figures 7, 8 x 2
+    assert ((src / "sweep.json").read_bytes(), (src / "results.jsonl").read_bytes()) == before
+    assert script.import_records(src, tmp_path / "paper", target) == 0  # already there
+    store = run_sweep(target, tmp_path / "paper", workers=1, progress=False)  # figure 9 only
+    fresh = run_sweep(target, tmp_path / "fresh", workers=1, progress=False)
+    assert _rows(store.path) == _rows(fresh.path)
+    meta = json.loads((tmp_path / "paper" / "sweep.json").read_text())
+    assert meta["hash"] == target.config_hash()
+
+
+def test_another_protocol_is_refused(tmp_path: Path) -> None:
+    script = _script()
+    src = tmp_path / "transfer"
+    src.mkdir()
+    sweep = Sweep(figures=(7,), transfer=True, **BASE)
+    (src / "sweep.json").write_text(
+        json.dumps({"hash": sweep.config_hash(), "sweep": sweep.to_json(), "commits": []})
+    )
+    (src / "results.jsonl").write_text("")
+    other = Sweep(figures=(7, 8), **{**BASE, "steps": 11})
+    with pytest.raises(ValueError, match="differs from the target in steps"):
+        script.import_records(src, tmp_path / "paper", other)
+    with pytest.raises(ValueError, match="not all among the target's"):
+        script.import_records(src, tmp_path / "paper", Sweep(figures=(8,), **BASE))
+    assert not (tmp_path / "paper").exists()
