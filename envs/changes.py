@@ -89,7 +89,7 @@ def make_changed_env(env_id: str, changes: Mapping[str, Any], **make_kwargs: Any
             problem = f"{key}: an attribute takes a number, got {value!r}"
         elif not math.isfinite(value):
             problem = f"{key}: an attribute takes a finite number, got {value}"
-        elif isinstance(getattr(base, key), numbers.Integral) and value != int(value):
+        elif isinstance(getattr(base, key), numbers.Integral) and not float(value).is_integer():
             problem = f"{key}: an integer attribute, got {value}"
         if problem is not None:
             env.close()
@@ -98,7 +98,7 @@ def make_changed_env(env_id: str, changes: Mapping[str, Any], **make_kwargs: Any
                 f"arguments: {', '.join(sorted(params)) or 'none'})"
             )
         old = getattr(base, key)
-        setattr(base, key, float(value) if isinstance(old, float) else int(value))
+        setattr(base, key, float(value) if isinstance(old, float) else int(float(value)))
     if rederive is not None:
         rederive(base)
     return env

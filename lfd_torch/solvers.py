@@ -22,22 +22,20 @@ import torch
 from torch import Tensor
 
 from lfd_torch.batch_rl import (
-    DENSE_KERNEL_MAX_STATES,
     DENSE_LIMIT,
     KernelSystem,
     LSPIResult,
     RewardFeatures,
     SampleSystem,
-    exact_mean_feature_values,
     lspi,
     lstd_mu,
     mean_lstd_mu_dual,
-    occupancy,
     use_dual,
 )
 from lfd_torch.data import Transitions
 from lfd_torch.features import StateActionFeatures, StateFeatures, TabularFeatures
 from lfd_torch.mdp import TabularMDP, fast_method, resolve_method, solve
+from lfd_torch.occupancy import DENSE_KERNEL_MAX_STATES, exact_mean_feature_values, occupancy
 from lfd_torch.setpolicy import greedy_policy
 
 __all__ = [

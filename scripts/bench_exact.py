@@ -24,11 +24,11 @@ from typing import Any
 import torch
 
 from lfd_torch import solvers, train
-from lfd_torch.batch_rl import _adjoint_occupancy, exact_mean_feature_values
 from lfd_torch.evaluation import normalized_error, normalized_error_of_reward
 from lfd_torch.experiments.figures import Sweep
 from lfd_torch.experiments.runner import Unit, run_unit
 from lfd_torch.mdp import resolve_method, solve
+from lfd_torch.occupancy import _adjoint_occupancy, exact_mean_feature_values
 from lfd_torch.setpolicy import greedy_policy
 
 ALGOS = ("Proj", "MWAL", "MMP")

@@ -16,7 +16,6 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lfd_torch.batch_rl import _adjoint_occupancy, exact_mean_feature_values
 from lfd_torch.envs import make_garnet
 from lfd_torch.mdp import (
     TabularMDP,
@@ -25,6 +24,7 @@ from lfd_torch.mdp import (
     policy_evaluation,
     solve,
 )
+from lfd_torch.occupancy import _adjoint_occupancy, exact_mean_feature_values
 from lfd_torch.setpolicy import greedy_policy
 from lfd_torch.solvers import ExactSolver
 
