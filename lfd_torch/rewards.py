@@ -26,9 +26,18 @@ from lfd_torch.atomic import atomic_open
 from lfd_torch.features import ObservationFeatures
 from lfd_torch.scores import MLPScore
 
-__all__ = ["RL_EXTRA_MESSAGE", "DQN_HYPERPARAMS", "LearnedReward", "RewardNetwork", "reoptimise"]
+__all__ = [
+    "RL_EXTRA_MESSAGE",
+    "DQN_HYPERPARAMS",
+    "LearnedReward",
+    "RewardNetwork",
+    "InverseBellmanReward",
+    "load_reward",
+    "reoptimise",
+]
 
 FORMAT = "lfd_torch.reward/1"
+JSTAR_FORMAT = "lfd_torch.reward-jstar/1"
 RL_EXTRA_MESSAGE = (
     "re-optimising a learned reward needs the rl extra (stable-baselines3): "
     'pip install "lfd_torch[rl]"'
@@ -135,12 +144,77 @@ class RewardNetwork(nn.Module):
         return model
 
 
-class LearnedReward(gymnasium.Wrapper):
-    """Replaces the env's reward by ``model(obs, onehot(action))`` of the observation the action
-    was taken in; ``info["true_reward"]`` keeps the env's own. Observations, actions,
-    termination and truncation are the env's."""
+class InverseBellmanReward(nn.Module):
+    """The inverse optimal Bellman image of a Q-network on transitions, with no regression:
+    ``r(s, a, s') = Q(s, a) - gamma (1 - terminated) max_b Q(s', b)``.
 
-    def __init__(self, env: gymnasium.Env, model: RewardNetwork) -> None:
+    Its mean over ``s'`` is ``J*Q(s, a)`` (Eq. (11) of the paper with the expectation sampled),
+    so by Theorem 2 the optimal policy of this reward is the greedy policy of ``Q``, on the
+    dynamics the transitions come from, whatever they are. It is CSI's ``exact`` head on vector
+    observations: step 1's Q-network is the reward, read on each transition the agent makes.
+    :meth:`transition` takes ``obs [N, obs_dim]``, actions ``[N]``, ``next_obs [N, obs_dim]``
+    and ``terminated [N]``; saved as ``reward.pt`` like :class:`RewardNetwork`.
+    """
+
+    def __init__(self, net: MLPScore, gamma: float) -> None:
+        super().__init__()
+        if not isinstance(net.features, ObservationFeatures):
+            raise TypeError("InverseBellmanReward needs an MLP over ObservationFeatures")
+        if not 0 <= gamma < 1:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+        self.net, self.gamma = net, float(gamma)
+        self.obs_dim, self.n_actions = net.features.dim, net.n_actions
+        self.hidden = [m.out_features for m in net.net if isinstance(m, nn.Linear)][:-1]
+
+    def _q(self, obs: Tensor) -> Tensor:
+        x = torch.as_tensor(obs).reshape(-1, self.obs_dim).to(torch.float64)
+        return self.net(x).to(torch.float64)
+
+    def transition(
+        self, obs: Tensor, actions: Tensor, next_obs: Tensor, terminated: Tensor
+    ) -> Tensor:
+        q = self._q(obs).gather(-1, torch.as_tensor(actions).long().reshape(-1, 1)).squeeze(-1)
+        live = 1.0 - torch.as_tensor(terminated).to(torch.float64).reshape(-1)
+        return q - self.gamma * live * self._q(next_obs).amax(-1)
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        payload = {
+            "format": JSTAR_FORMAT,
+            "obs_dim": self.obs_dim,
+            "n_actions": self.n_actions,
+            "hidden": list(self.hidden),
+            "gamma": self.gamma,
+            "state_dict": dict(self.net.state_dict()),
+        }
+        with atomic_open(path) as f:
+            torch.save(payload, f)
+
+
+def load_reward(path: str | os.PathLike[str]) -> RewardNetwork | InverseBellmanReward:
+    """A ``reward.pt`` of either kind (``weights_only=True``: a file can never run code)."""
+    payload = torch.load(Path(path), weights_only=True, map_location="cpu")
+    kind = payload.get("format") if isinstance(payload, dict) else None
+    if kind == FORMAT:
+        return RewardNetwork.load(path)
+    if kind != JSTAR_FORMAT:
+        raise ValueError(f"{path} is not an lfd_torch reward ({FORMAT} or {JSTAR_FORMAT})")
+    net = MLPScore(
+        ObservationFeatures(payload["obs_dim"]),
+        payload["n_actions"],
+        hidden=tuple(payload["hidden"]),
+    )
+    net.load_state_dict(payload["state_dict"])
+    return InverseBellmanReward(net, payload["gamma"])
+
+
+class LearnedReward(gymnasium.Wrapper):
+    """Replaces the env's reward by the learned one: ``model(obs, onehot(action))`` of the
+    observation the action was taken in (a :class:`RewardNetwork`), or ``model.transition(obs,
+    action, next_obs, terminated)`` of the whole transition (an :class:`InverseBellmanReward`);
+    ``info["true_reward"]`` keeps the env's own. Observations, actions, termination and
+    truncation are the env's."""
+
+    def __init__(self, env: gymnasium.Env, model: RewardNetwork | InverseBellmanReward) -> None:
         super().__init__(env)
         if not isinstance(env.action_space, gymnasium.spaces.Discrete):
             raise ValueError(f"LearnedReward needs a Discrete action space, got {env.action_space}")
@@ -160,17 +234,22 @@ class LearnedReward(gymnasium.Wrapper):
         space = self.env.action_space
         assert isinstance(space, gymnasium.spaces.Discrete)  # checked in __init__
         a = int(action) - int(space.start)
-        with torch.no_grad():
-            x = torch.as_tensor(np.asarray(self._obs, dtype=np.float64)).reshape(1, -1)
-            reward = float(self.model.table(x)[0, a])
+        x = torch.as_tensor(np.asarray(self._obs, dtype=np.float64)).reshape(1, -1)
         obs, true_reward, terminated, truncated, info = self.env.step(action)
+        with torch.no_grad():
+            if isinstance(self.model, InverseBellmanReward):
+                nxt = torch.as_tensor(np.asarray(obs, dtype=np.float64)).reshape(1, -1)
+                done = torch.tensor([bool(terminated)])
+                reward = float(self.model.transition(x, torch.tensor([a]), nxt, done)[0])
+            else:
+                reward = float(self.model.table(x)[0, a])
         self._obs = obs
         return obs, reward, terminated, truncated, {**info, "true_reward": true_reward}
 
 
 def reoptimise(
     make_env: Any,
-    model: RewardNetwork,
+    model: RewardNetwork | InverseBellmanReward,
     *,
     task: str,
     steps: int | None = None,

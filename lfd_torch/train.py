@@ -504,12 +504,19 @@ def make_trainer(
         return score_learner(cfg.algo)
     # CSI: step 1 a score learner, step 2 a head
     head = csi_head(cfg, problem)
-    if head == "exact" and not (cfg.known_dynamics and problem.mdp is not None):
+    if problem.obs_dim is not None:
+        if head not in ("exact", "mlp"):
+            raise UsageError(
+                f"--csi-head {head}: on vector observations CSI's reward is exact (J* of the "
+                "Q-network on each transition) or the MLP head (mlp)"
+            )
+        if head == "exact" and cfg.score != "mlp":
+            raise UsageError(
+                "--csi-head exact on vector observations reads a Q-network: use --score mlp, "
+                "or --csi-head mlp"
+            )
+    elif head == "exact" and not (cfg.known_dynamics and problem.mdp is not None):
         raise UsageError("--csi-head exact needs the model: use --known-dynamics on a model env")
-    if problem.obs_dim is not None and head != "mlp":
-        raise UsageError(
-            f"--csi-head {head}: on vector observations CSI's reward is the MLP head (mlp)"
-        )
     head_input = _tree_input(problem) if head == "tree" else make_features(cfg, problem)
     head_kwargs: dict[str, Any] = {}
     if head == "mlp" and problem.obs_dim is not None:
@@ -767,12 +774,13 @@ def transfer_score(target: Any, result: Any) -> float:
 
 
 def csi_head(cfg: TrainConfig, problem: Problem) -> CSIHead:
-    """CSI's step 2: ``cfg.csi_head``, else ``exact`` when the learner sees a model, else
-    ``ridge``."""
+    """CSI's step 2: ``cfg.csi_head``, else ``exact`` when the learner sees a model or when an
+    MLP Q-network sees vector observations (J* of the Q-network on each transition: no
+    regression), ``mlp`` for another score on vector observations, else ``ridge``."""
     if cfg.csi_head is not None:
         return cfg.csi_head
-    if problem.obs_dim is not None:
-        return "mlp"  # vector observations: the reward is an MLP over them
+    if problem.obs_dim is not None:  # a Q-network: its J* on transitions; else regressed
+        return "exact" if cfg.score == "mlp" else "mlp"
     return "exact" if cfg.known_dynamics and problem.mdp is not None else "ridge"
 
 

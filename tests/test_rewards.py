@@ -73,6 +73,8 @@ def test_csi_on_cartpole_writes_a_loadable_reward_network(demos: Path, tmp_path:
             *FAST,
             "--algo",
             "csi",
+            "--csi-head",
+            "mlp",
             "--no-reoptimise",
             "--out",
             str(out),
@@ -102,6 +104,39 @@ def test_csi_on_cartpole_writes_a_loadable_reward_network(demos: Path, tmp_path:
         onehot = torch.nn.functional.one_hot(actions, 2)
         rmse = float((model(states, onehot) - targets).pow(2).mean().sqrt())
     assert rmse == pytest.approx(metrics["head_rmse"], rel=1e-5, abs=1e-6)
+
+
+def test_csi_by_default_rewards_transitions_with_its_q_networks_j_star(
+    demos: Path, tmp_path: Path
+) -> None:
+    """On vector observations with an MLP Q-network, CSI's default reward is exact: ``Q(s, a) -
+    gamma (1 - terminated) max_b Q(s', b)`` of step 1's network on each transition, checked by
+    hand from ``score.pt`` on CartPole steps until the pole falls (a terminal step included)."""
+    from lfd_torch.features import ObservationFeatures
+    from lfd_torch.rewards import InverseBellmanReward, load_reward
+    from lfd_torch.scores import MLPScore
+
+    out = tmp_path / "r"
+    flags = ["--algo", "csi", "--no-reoptimise", "--eval-episodes", "2", "--out", str(out)]
+    assert train.main(["--demos", str(demos), *FAST, *flags]) == 0
+    assert json.loads((out / "config.json").read_text())["csi_head"] == "exact"
+    model = load_reward(out / "reward.pt")
+    assert isinstance(model, InverseBellmanReward) and model.gamma == 0.9
+    q = MLPScore(ObservationFeatures(4), 2)
+    q.load_state_dict(torch.load(out / "score.pt", weights_only=True))
+    env = LearnedReward(gymnasium.make("CartPole-v1"), model)
+    obs, _ = env.reset(seed=5)
+    terminated, steps = False, 0
+    while not terminated:
+        action = steps % 3 == 0  # mostly left: the pole falls within a few dozen steps
+        nxt, r, terminated, truncated, info = env.step(int(action))
+        with torch.no_grad():
+            q_sa = float(q(torch.as_tensor(obs)[None].double())[0, int(action)])
+            v = 0.0 if terminated else float(q(torch.as_tensor(nxt)[None].double()).max())
+        assert r == pytest.approx(q_sa - 0.9 * v, abs=1e-12)
+        assert info["true_reward"] == 1.0
+        obs, steps = nxt, steps + 1
+    assert 5 < steps < 200
 
 
 def test_learned_reward_replaces_the_reward_and_keeps_the_dynamics() -> None:
@@ -165,7 +200,7 @@ def test_csi_heads_other_than_mlp_are_refused_on_observations(demos: Path, tmp_p
         ]
     )
     err = capsys.readouterr().err
-    assert rc == 2 and "CSI's reward is the MLP head" in err and not (tmp_path / "r").exists()
+    assert rc == 2 and "CSI's reward is exact" in err and not (tmp_path / "r").exists()
 
 
 def test_reoptimise_trains_a_second_agent_on_the_changed_dynamics(

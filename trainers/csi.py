@@ -230,11 +230,30 @@ class CSITrainer(Trainer):
         )
 
     def _finish_continuous(self, score: nn.Module, batch: Batch) -> FitResult:
-        """Vector observations: no reward table, the MLP head itself is the reward
-        (``result.reward_model``, a :class:`~lfd_torch.rewards.RewardNetwork`)."""
+        """Vector observations: no reward table. The ``exact`` head's reward is step 1's
+        Q-network read on transitions, ``Q(s, a) - gamma (1 - terminated) max_b Q(s', b)`` (an
+        :class:`~lfd_torch.rewards.InverseBellmanReward`: no regression); the MLP head's is the
+        head itself (a :class:`~lfd_torch.rewards.RewardNetwork`); either is
+        ``result.reward_model``."""
         from lfd_torch.features import ObservationFeatures
-        from lfd_torch.rewards import RewardNetwork
+        from lfd_torch.rewards import InverseBellmanReward, RewardNetwork
+        from lfd_torch.scores import MLPScore
 
+        if self.head == "exact":
+            if not (
+                isinstance(score, MLPScore) and isinstance(score.features, ObservationFeatures)
+            ):
+                raise ValueError(
+                    "the exact head on vector observations reads step 1's Q-network on "
+                    "transitions: step 1 must be an MLP over ObservationFeatures"
+                )
+            return FitResult(
+                score=score,
+                policy=None,
+                reward_model=InverseBellmanReward(score, batch.gamma),
+                policy_suffix="_policy",
+                metrics={f"step1_{k}": v for k, v in self.step1_metrics.items() if k == "seconds"},
+            )
         if self.head != "mlp" or not isinstance(self.features, ObservationFeatures):
             raise ValueError(
                 "CSI on vector observations regresses J*Q with the MLP head over the "
