@@ -334,6 +334,18 @@ def line_style(algo: str, algos: Sequence[str]) -> dict[str, str]:
     return {"color": f"C{k % 10}", "marker": _MARKERS[k % len(_MARKERS)]}
 
 
+def h_axis(ax: Any, h_all: Sequence[int], ylabel: str, title: str, fontsize: int) -> None:
+    """A panel against H_E: log scale with a tick at each H_E of the grid, from 0 up."""
+    ax.set_xscale("log")
+    ax.set_xticks(h_all, labels=[str(h) for h in h_all])
+    ax.set_xticks([], minor=True)
+    ax.set_xlabel("H_E (expert trajectory length)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title, fontsize=fontsize)
+    ax.grid(True, alpha=0.3)
+    ax.set_ylim(bottom=0)
+
+
 def plot_figure(rows: Sequence[dict[str, Any]], figure: int, path: PathLike) -> Path:
     """Figure ``figure`` as the paper draws it: (a) mean T against H_E with its bootstrap band,
     (b) std_A against H_E, one line per algorithm, log-scale H_E; a PNG written atomically.
@@ -370,14 +382,7 @@ def plot_figure(rows: Sequence[dict[str, Any]], figure: int, path: PathLike) -> 
         (ax_t, "(a) performance", "T (normalized error)"),
         (ax_s, "(b) standard deviation", "std_A"),
     ):
-        ax.set_xscale("log")
-        ax.set_xticks(h_all, labels=[str(h) for h in h_all])
-        ax.set_xticks([], minor=True)
-        ax.set_xlabel("H_E (expert trajectory length)")
-        ax.set_ylabel(ylabel)
-        ax.set_title(f"{title}: {panel}", fontsize=10)
-        ax.grid(True, alpha=0.3)
-        ax.set_ylim(bottom=0)
+        h_axis(ax, h_all, ylabel, f"{title}: {panel}", fontsize=10)
     ax_s.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)

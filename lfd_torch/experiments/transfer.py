@@ -244,7 +244,7 @@ def plot_transfer(rows: Sequence[dict[str, Any]], path: PathLike) -> Path:
     atomically. Raises ``ValueError`` when no row has a transfer score."""
     from matplotlib.figure import Figure
 
-    from lfd_torch.experiments.aggregate import _algo_order, line_style
+    from lfd_torch.experiments.aggregate import _algo_order, h_axis, line_style
 
     figures = sorted({r["figure"] for r in rows if r.get("mean_T_transfer") is not None})
     if not figures:
@@ -283,14 +283,7 @@ def plot_transfer(rows: Sequence[dict[str, Any]], path: PathLike) -> Path:
                         alpha=0.10,
                         linewidth=0,
                     )
-            ax.set_xscale("log")
-            ax.set_xticks(h_all, labels=[str(h) for h in h_all])
-            ax.set_xticks([], minor=True)
-            ax.set_xlabel("H_E (expert trajectory length)")
-            ax.set_ylabel(score)
-            ax.set_title(f"{_setting(rows, figure)}: {TARGETS[score][2]}", fontsize=9)
-            ax.grid(True, alpha=0.3)
-            ax.set_ylim(bottom=0)
+            h_axis(ax, h_all, score, f"{_setting(rows, figure)}: {TARGETS[score][2]}", 9)
         axes[i][-1].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
