@@ -1,8 +1,10 @@
-"""The code still gives the committed paper run's numbers (same seed, same numbers).
+"""The code still gives the committed runs' numbers (same seed, same numbers).
 
 One unit of figure 8 (no model: the sampled |J*Q|, CSI's regression head, LSPI and LSTD-mu on
-data, every path that episodic masking touches) is recomputed with ``run_unit`` and compared
-field by field with its records in ``docs/figures/paper-v1/results.jsonl.gz`` (all but seconds).
+data, every path that episodic masking touches) of the first paper run
+(``docs/figures/paper-v1``), and one of the transfer figure (``docs/figures/transfer``: the
+corrected preset's lines and both transfer scores), are recomputed with ``run_unit`` and compared
+field by field with their records (all but seconds).
 """
 
 from __future__ import annotations
@@ -15,28 +17,34 @@ import pytest
 from lfd_torch.experiments.aggregate import load_records
 from lfd_torch.experiments.runner import Unit, run_unit
 
-PAPER = Path(__file__).resolve().parents[2] / "docs" / "figures" / "paper-v1"
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.integration
-def test_a_committed_unit_recomputes_exactly() -> None:
+@pytest.mark.parametrize(
+    ("folder", "unit", "lines"),
+    [("paper-v1", (8, 3, 2), 9), ("transfer", (8, 2, 4), 11)],
+    ids=["paper-v1", "transfer"],
+)
+def test_a_committed_unit_recomputes_exactly(folder: str, unit: tuple, lines: int) -> None:
     import importlib.util
 
+    runs = ROOT / "docs" / "figures" / folder
     spec = importlib.util.spec_from_file_location(
-        "check_records", PAPER.parents[2] / "scripts" / "check_records.py"
+        "check_records", ROOT / "scripts" / "check_records.py"
     )
     assert spec is not None and spec.loader is not None
     check_records = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(check_records)
-    meta = json.loads((PAPER / "sweep.json").read_text())
+    meta = json.loads((runs / "sweep.json").read_text())
     sweep = check_records._sweep(meta)  # also checks the stored hash
     stored = [
         r
-        for r in load_records(PAPER / "results.jsonl.gz")
-        if (r["figure"], r["garnet"], r["dataset"]) == (8, 3, 2)
+        for r in load_records(runs / "results.jsonl.gz")
+        if (r["figure"], r["garnet"], r["dataset"]) == unit
     ]
-    assert len(stored) == 9 * 6  # nine learners x six H_E
-    new = {(r["algo"], r["H_E"]): r for r in run_unit(sweep, Unit(8, 3, 2), meta["hash"])}
+    assert len(stored) == lines * 6  # the learners x six H_E
+    new = {(r["algo"], r["H_E"]): r for r in run_unit(sweep, Unit(*unit), meta["hash"])}
     assert len(new) == len(stored)
     for old in stored:
         mine = new[(old["algo"], old["H_E"])]
