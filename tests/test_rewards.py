@@ -239,3 +239,44 @@ def test_reoptimise_trains_a_second_agent_on_the_changed_dynamics(
     assert m["reward_return_mean"] == left_returns(10.0)
     assert m["transfer_reward_return_mean"] == left_returns(2.0)
     assert m["transfer_reward_return_mean"] > m["reward_return_mean"]
+
+
+def test_the_transition_reward_of_a_q_network_has_it_as_optimal_q_on_any_dynamics() -> None:
+    """``r(s, a, s') = Q(s, a) - gamma max_b Q(s', b)`` (InverseBellmanReward) on one-hot
+    observations of a random MDP: its expected reward under a kernel P is ``J*_P Q``, and the
+    exact solver's optimal Q-function of that reward is Q, for the kernel the Q-network was
+    fitted on and for any other (docs/transfer.md): such a reward carries the policy only."""
+    from lfd_torch.features import ObservationFeatures
+    from lfd_torch.mdp import TabularMDP, solve
+    from lfd_torch.rewards import InverseBellmanReward
+    from lfd_torch.scores import MLPScore
+
+    torch.manual_seed(0)
+    n_s, n_a, gamma = 7, 3, 0.8
+    net = MLPScore(ObservationFeatures(n_s), n_a, hidden=(16,))
+    model = InverseBellmanReward(net, gamma)
+    eye = torch.eye(n_s, dtype=torch.float64)
+    with torch.no_grad():
+        q = net(eye).to(torch.float64)  # [S, A]
+    rng = np.random.default_rng(3)
+    for _ in range(3):  # three random kernels
+        ns = rng.integers(0, n_s, size=(n_s, n_a, 2))
+        probs = rng.dirichlet(np.ones(2), size=(n_s, n_a))
+        reward = torch.zeros(n_s, n_a, dtype=torch.float64)
+        with torch.no_grad():
+            for s in range(n_s):
+                for a in range(n_a):
+                    for k in range(2):
+                        r = model.transition(
+                            eye[s : s + 1],
+                            torch.tensor([a]),
+                            eye[ns[s, a, k]][None],
+                            torch.tensor([False]),
+                        )
+                        reward[s, a] += float(probs[s, a, k]) * float(r[0])
+        mdp = TabularMDP(ns, probs, reward.numpy(), gamma)
+        torch.testing.assert_close(solve(mdp).q, q, rtol=0, atol=1e-9)
+    # terminal transitions: no successor value
+    with torch.no_grad():
+        r = model.transition(eye[:1], torch.tensor([1]), eye[1:2], torch.tensor([True]))
+    assert float(r[0]) == pytest.approx(float(q[0, 1]), abs=1e-12)
