@@ -107,7 +107,7 @@ class RewardNetwork(nn.Module):
             raise TypeError("RewardNetwork needs an MLP over ObservationFeatures")
         self.net = net
         self.obs_dim, self.n_actions = net.features.dim, net.n_actions
-        self.hidden = [m.out_features for m in net.net if isinstance(m, nn.Linear)][:-1]
+        self.hidden = _hidden(net)
 
     @classmethod
     def build(cls, obs_dim: int, n_actions: int, hidden: Sequence[int] = (64, 64)) -> RewardNetwork:
@@ -123,25 +123,54 @@ class RewardNetwork(nn.Module):
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """``reward.pt``: the architecture and the weights, nothing pickled (written atomically)."""
-        payload = {
-            "format": FORMAT,
-            "obs_dim": self.obs_dim,
-            "n_actions": self.n_actions,
-            "hidden": list(self.hidden),
-            "state_dict": dict(self.net.state_dict()),
-        }
-        with atomic_open(path) as f:
-            torch.save(payload, f)
+        _save(path, self.net, FORMAT)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> RewardNetwork:
         """Read a ``reward.pt`` (``weights_only=True``: a file can never run code)."""
-        payload = torch.load(Path(path), weights_only=True, map_location="cpu")
-        if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        payload = _read(path)
+        if payload.get("format") != FORMAT:
             raise ValueError(f"{path} is not an lfd_torch reward network ({FORMAT})")
-        model = cls.build(payload["obs_dim"], payload["n_actions"], payload["hidden"])
-        model.net.load_state_dict(payload["state_dict"])
-        return model
+        return cls(_net(payload))
+
+
+def _hidden(net: MLPScore) -> list[int]:
+    """The hidden widths of an MLP score function."""
+    return [m.out_features for m in net.net if isinstance(m, nn.Linear)][:-1]
+
+
+def _save(path: str | os.PathLike[str], net: MLPScore, fmt: str, **extra: Any) -> None:
+    """A reward module's ``reward.pt``: its format, the MLP's architecture and weights, and
+    ``extra`` plain values; nothing pickled, written atomically."""
+    payload = {
+        "format": fmt,
+        "obs_dim": net.features.dim,
+        "n_actions": net.n_actions,
+        "hidden": _hidden(net),
+        **extra,
+        "state_dict": dict(net.state_dict()),
+    }
+    with atomic_open(path) as f:
+        torch.save(payload, f)
+
+
+def _read(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A ``reward.pt``'s payload (``weights_only=True``: a file can never run code)."""
+    payload = torch.load(Path(path), weights_only=True, map_location="cpu")
+    if not isinstance(payload, dict):
+        raise ValueError(f"{path} is not an lfd_torch reward ({FORMAT} or {JSTAR_FORMAT})")
+    return payload
+
+
+def _net(payload: dict[str, Any]) -> MLPScore:
+    """The MLP of a ``reward.pt`` payload, its weights loaded."""
+    net = MLPScore(
+        ObservationFeatures(payload["obs_dim"]),
+        payload["n_actions"],
+        hidden=tuple(payload["hidden"]),
+    )
+    net.load_state_dict(payload["state_dict"])
+    return net
 
 
 class InverseBellmanReward(nn.Module):
@@ -164,7 +193,6 @@ class InverseBellmanReward(nn.Module):
             raise ValueError(f"gamma must be in [0, 1), got {gamma}")
         self.net, self.gamma = net, float(gamma)
         self.obs_dim, self.n_actions = net.features.dim, net.n_actions
-        self.hidden = [m.out_features for m in net.net if isinstance(m, nn.Linear)][:-1]
 
     def _q(self, obs: Tensor) -> Tensor:
         x = torch.as_tensor(obs).reshape(-1, self.obs_dim).to(torch.float64)
@@ -178,33 +206,19 @@ class InverseBellmanReward(nn.Module):
         return q - self.gamma * live * self._q(next_obs).amax(-1)
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        payload = {
-            "format": JSTAR_FORMAT,
-            "obs_dim": self.obs_dim,
-            "n_actions": self.n_actions,
-            "hidden": list(self.hidden),
-            "gamma": self.gamma,
-            "state_dict": dict(self.net.state_dict()),
-        }
-        with atomic_open(path) as f:
-            torch.save(payload, f)
+        _save(path, self.net, JSTAR_FORMAT, gamma=self.gamma)
 
 
 def load_reward(path: str | os.PathLike[str]) -> RewardNetwork | InverseBellmanReward:
-    """A ``reward.pt`` of either kind (``weights_only=True``: a file can never run code)."""
-    payload = torch.load(Path(path), weights_only=True, map_location="cpu")
-    kind = payload.get("format") if isinstance(payload, dict) else None
+    """A ``reward.pt`` of either kind, read once (``weights_only=True``: a file can never run
+    code)."""
+    payload = _read(path)
+    kind = payload.get("format")
     if kind == FORMAT:
-        return RewardNetwork.load(path)
+        return RewardNetwork(_net(payload))
     if kind != JSTAR_FORMAT:
         raise ValueError(f"{path} is not an lfd_torch reward ({FORMAT} or {JSTAR_FORMAT})")
-    net = MLPScore(
-        ObservationFeatures(payload["obs_dim"]),
-        payload["n_actions"],
-        hidden=tuple(payload["hidden"]),
-    )
-    net.load_state_dict(payload["state_dict"])
-    return InverseBellmanReward(net, payload["gamma"])
+    return InverseBellmanReward(_net(payload), payload["gamma"])
 
 
 class LearnedReward(gymnasium.Wrapper):
