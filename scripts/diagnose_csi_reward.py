@@ -5,9 +5,10 @@ From a CSI run directory (``python -m lfd_torch.train --env CartPole-v1 --algo c
 the run's discount) on one of two rewards and prints the agent's true return over held-out
 evaluation seeds:
 
-- ``head``: CSI's step-2 reward network (``reward.pt``), as ``--reoptimise`` does;
+- ``head``: the run's ``reward.pt``, as ``--reoptimise`` does;
 - ``jstar``: the exact inverse Bellman image of step 1's Q-network (``score.pt``), computed on
-  every transition the agent makes: ``r = Q(s, a) - gamma (1 - terminated) max_b Q(s', b)``.
+  every transition the agent makes: ``r = Q(s, a) - gamma (1 - terminated) max_b Q(s', b)``
+  (:class:`lfd_torch.rewards.InverseBellmanReward`, CSI's default exact head).
 
 By Theorem 2 the optimal policy of ``jstar`` is the step-1 policy (the IL policy, which returns
 500 on CartPole): if DQN recovers it from ``jstar`` but not from ``head``, the regression of
@@ -22,51 +23,14 @@ import argparse
 import json
 import time
 from pathlib import Path
-from typing import Any
 
 import gymnasium as gym
-import numpy as np
 import torch
 
 
-class JStarReward(gym.Wrapper):
-    """The env's reward replaced by ``Q(s, a) - gamma (1 - terminated) max_b Q(s', b)``."""
-
-    def __init__(self, env: gym.Env, q: Any, gamma: float) -> None:
-        super().__init__(env)
-        self.q, self.gamma, self.obs = q, gamma, None
-
-    def _scores(self, obs: Any) -> torch.Tensor:
-        with torch.no_grad():
-            return self.q(torch.as_tensor(np.asarray(obs)).reshape(1, -1).double())[0]
-
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        obs, info = self.env.reset(**kwargs)
-        self.obs = obs
-        return obs, info
-
-    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
-        obs, true_reward, terminated, truncated, info = self.env.step(action)
-        q_sa = float(self._scores(self.obs)[int(action)])
-        nxt = 0.0 if terminated else float(self._scores(obs).max())
-        self.obs = obs
-        return (
-            obs,
-            q_sa - self.gamma * nxt,
-            terminated,
-            truncated,
-            {
-                **info,
-                "true_reward": true_reward,
-            },
-        )
-
-
 def main() -> None:
-    from stable_baselines3 import DQN
-
     from lfd_torch import train
-    from lfd_torch.rewards import DQN_HYPERPARAMS, LearnedReward, RewardNetwork
+    from lfd_torch.rewards import InverseBellmanReward, load_reward, reoptimise
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("run", type=Path)
@@ -80,27 +44,20 @@ def main() -> None:
     score = train.make_score(cfg, train.make_features(cfg, problem), problem.n_actions)
     score.load_state_dict(torch.load(args.run / "score.pt", weights_only=True))
     score.eval()
-    head = RewardNetwork.load(args.run / "reward.pt")
+    rewards = {
+        "head": load_reward(args.run / "reward.pt"),
+        "jstar": InverseBellmanReward(score, cfg.gamma),
+    }
     for kind in args.rewards:
-        env = gym.make(cfg.env)
-        wrapped = LearnedReward(env, head) if kind == "head" else JStarReward(env, score, cfg.gamma)
-        hp = dict(DQN_HYPERPARAMS[cfg.env])
-        steps = int(hp.pop("n_timesteps")) if args.rl_steps is None else args.rl_steps
-        hp.pop("n_timesteps", None)
-        net_arch = hp.pop("net_arch")
-        hp["gamma"] = cfg.gamma
-        wrapped.reset(seed=cfg.seed)
         start = time.perf_counter()
-        agent = DQN(
-            "MlpPolicy",
-            wrapped,
+        agent = reoptimise(
+            lambda: gym.make(cfg.env),
+            rewards[kind],
+            task=cfg.env,
+            steps=args.rl_steps,
+            gamma=cfg.gamma,
             seed=cfg.seed,
-            verbose=0,
-            device="cpu",
-            policy_kwargs={"net_arch": net_arch},
-            **hp,
         )
-        agent.learn(total_timesteps=steps)
         seconds = time.perf_counter() - start
         returns = train.rollout_returns(
             gym.make(cfg.env),
@@ -108,6 +65,7 @@ def main() -> None:
             args.eval_episodes,
             train.eval_seed(cfg),
         )
+        steps = "rl-zoo3's" if args.rl_steps is None else str(args.rl_steps)
         print(
             f"{kind}: true return {returns.mean():.1f} ± {returns.std():.1f} over "
             f"{args.eval_episodes} held-out episodes ({steps} DQN steps, {seconds:.0f} s)",
