@@ -735,8 +735,10 @@ def _scored(
         # on the task, then (--transfer-env-kwargs) on the changed dynamics: a new agent there
         where = [("reward_return", lambda: make_env(cfg), problem.env)]
         if problem.transfer_env is not None:
-            where.append(("transfer_reward_return", lambda: make_transfer_env(cfg), None))
-        for key, make, env in where:
+            where.append(
+                ("transfer_reward_return", lambda: make_transfer_env(cfg), problem.transfer_env)
+            )
+        for key, make, target in where:
             start = time.perf_counter()
             agent = reoptimise(
                 make,
@@ -747,7 +749,6 @@ def _scored(
                 seed=cfg.seed,
             )
             seconds += time.perf_counter() - start
-            target = problem.transfer_env if env is None else env
             start_action = int(target.action_space.start)
 
             def agent_act(obs: Any, agent: Any = agent, start_action: int = start_action) -> int:
