@@ -26,7 +26,7 @@ Algo = Literal["classif", "tree", "rcal", "csi", "scirl", "proj", "mwal", "mmp"]
 FeaturesName = Literal["tabular", "rbf", "coords"]
 ScoreName = Literal["linear", "mlp", "boosted"]
 CSIScore = Literal["classif", "rcal"]
-CSIHead = Literal["exact", "ridge", "tree", "mlp"]
+CSIHead = Literal["exact", "ridge", "tree", "mlp", "value"]
 ExpertMu = Literal["lstd", "monte-carlo"]
 RewardFeaturesName = Literal["state", "state-action"]
 Optimizer = Literal["subgradient", "adam"]
@@ -80,7 +80,8 @@ class TrainConfig:
     csi_score: CSIScore = _f("rcal", "CSI step 1: the score learner", choices=get_args(CSIScore))
     csi_head: CSIHead | None = _f(
         None,
-        "CSI step 2 (default: exact with known dynamics, else ridge)",
+        "CSI step 2 (default: exact with known dynamics, else ridge); value is the state reward "
+        "R(s) = max_a Q(s, a), which transfers to new dynamics (docs/reward_priors.md)",
         choices=get_args(CSIHead),
     )
     csi_heuristic: bool = _f(True, "CSI: add the authors' samples for non-expert actions")

@@ -32,12 +32,15 @@ __all__ = [
     "LearnedReward",
     "RewardNetwork",
     "InverseBellmanReward",
+    "StateValueReward",
     "load_reward",
     "reoptimise",
 ]
 
 FORMAT = "lfd_torch.reward/1"
 JSTAR_FORMAT = "lfd_torch.reward-jstar/1"
+VALUE_FORMAT = "lfd_torch.reward-value/1"
+_FORMATS = f"{FORMAT}, {JSTAR_FORMAT} or {VALUE_FORMAT}"
 RL_EXTRA_MESSAGE = (
     "re-optimising a learned reward needs the rl extra (stable-baselines3): "
     'pip install "lfd_torch[rl]"'
@@ -158,7 +161,7 @@ def _read(path: str | os.PathLike[str]) -> dict[str, Any]:
     """A ``reward.pt``'s payload (``weights_only=True``: a file can never run code)."""
     payload = torch.load(Path(path), weights_only=True, map_location="cpu")
     if not isinstance(payload, dict):
-        raise ValueError(f"{path} is not an lfd_torch reward ({FORMAT} or {JSTAR_FORMAT})")
+        raise ValueError(f"{path} is not an lfd_torch reward ({_FORMATS})")
     return payload
 
 
@@ -209,26 +212,60 @@ class InverseBellmanReward(nn.Module):
         _save(path, self.net, JSTAR_FORMAT, gamma=self.gamma)
 
 
-def load_reward(path: str | os.PathLike[str]) -> RewardNetwork | InverseBellmanReward:
-    """A ``reward.pt`` of either kind, read once (``weights_only=True``: a file can never run
+class StateValueReward(nn.Module):
+    """A state reward from a Q-network: ``R(s) = max_b Q(s, b)``, the same for every action.
+
+    CSI's ``value`` head on vector observations (:func:`lfd_torch.trainers.csi.value_reward`
+    on tables): step 1's value function is the reward. It sees the observation only, so it is
+    state-only by construction. ``forward(obs [N, obs_dim], action_onehot [N, A]) -> [N]`` and
+    :meth:`table` ``-> [N, A]`` as :class:`RewardNetwork`; saved as ``reward.pt`` the same way.
+    """
+
+    def __init__(self, net: MLPScore) -> None:
+        super().__init__()
+        if not isinstance(net.features, ObservationFeatures):
+            raise TypeError("StateValueReward needs an MLP over ObservationFeatures")
+        self.net = net
+        self.obs_dim, self.n_actions = net.features.dim, net.n_actions
+
+    def table(self, obs: Tensor) -> Tensor:
+        x = torch.as_tensor(obs).reshape(-1, self.obs_dim).to(torch.float64)
+        v = self.net(x).to(torch.float64).amax(-1, keepdim=True)
+        return v.expand(-1, self.n_actions)
+
+    def forward(self, obs: Tensor, action_onehot: Tensor) -> Tensor:
+        return (self.table(obs) * action_onehot.to(torch.float64)).sum(-1)
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        _save(path, self.net, VALUE_FORMAT)
+
+
+AnyReward = RewardNetwork | InverseBellmanReward | StateValueReward
+
+
+def load_reward(path: str | os.PathLike[str]) -> AnyReward:
+    """A ``reward.pt`` of any kind, read once (``weights_only=True``: a file can never run
     code)."""
     payload = _read(path)
     kind = payload.get("format")
     if kind == FORMAT:
         return RewardNetwork(_net(payload))
+    if kind == VALUE_FORMAT:
+        return StateValueReward(_net(payload))
     if kind != JSTAR_FORMAT:
-        raise ValueError(f"{path} is not an lfd_torch reward ({FORMAT} or {JSTAR_FORMAT})")
+        raise ValueError(f"{path} is not an lfd_torch reward ({_FORMATS})")
     return InverseBellmanReward(_net(payload), payload["gamma"])
 
 
 class LearnedReward(gymnasium.Wrapper):
     """Replaces the env's reward by the learned one: ``model(obs, onehot(action))`` of the
-    observation the action was taken in (a :class:`RewardNetwork`), or ``model.transition(obs,
+    observation the action was taken in (a :class:`RewardNetwork` or
+    :class:`StateValueReward`), or ``model.transition(obs,
     action, next_obs, terminated)`` of the whole transition (an :class:`InverseBellmanReward`);
     ``info["true_reward"]`` keeps the env's own. Observations, actions, termination and
     truncation are the env's."""
 
-    def __init__(self, env: gymnasium.Env, model: RewardNetwork | InverseBellmanReward) -> None:
+    def __init__(self, env: gymnasium.Env, model: AnyReward) -> None:
         super().__init__(env)
         if not isinstance(env.action_space, gymnasium.spaces.Discrete):
             raise ValueError(f"LearnedReward needs a Discrete action space, got {env.action_space}")
@@ -263,7 +300,7 @@ class LearnedReward(gymnasium.Wrapper):
 
 def reoptimise(
     make_env: Any,
-    model: RewardNetwork | InverseBellmanReward,
+    model: AnyReward,
     *,
     task: str,
     steps: int | None = None,

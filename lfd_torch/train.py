@@ -505,14 +505,15 @@ def make_trainer(
     # CSI: step 1 a score learner, step 2 a head
     head = csi_head(cfg, problem)
     if problem.obs_dim is not None:
-        if head not in ("exact", "mlp"):
+        if head not in ("exact", "mlp", "value"):
             raise UsageError(
                 f"--csi-head {head}: on vector observations CSI's reward is exact (J* of the "
-                "Q-network on each transition) or the MLP head (mlp)"
+                "Q-network on each transition), value (its max over actions) or the MLP head "
+                "(mlp)"
             )
-        if head == "exact" and cfg.score != "mlp":
+        if head in ("exact", "value") and cfg.score != "mlp":
             raise UsageError(
-                "--csi-head exact on vector observations reads a Q-network: use --score mlp, "
+                f"--csi-head {head} on vector observations reads a Q-network: use --score mlp, "
                 "or --csi-head mlp"
             )
     elif head == "exact" and not (cfg.known_dynamics and problem.mdp is not None):

@@ -6,13 +6,15 @@ optimal Q-function is Q, so with the model the reward is exact (Eq. 11). Without
 regressed from D_R: targets ``r_j = Q(s_j, a_j) - gamma max_b Q(s'_j, b)``, plus the authors'
 heuristic samples ``((s_i, a), r_min - 1)`` for every expert sample i and non-expert action a,
 which tell the regressor that unseen actions are worse. The paper's nonparametric CSI is boosted
-RCAL followed by a regression-tree head.
+RCAL followed by a regression-tree head. Beyond the paper, the ``value`` head
+(:func:`value_reward`) takes the state reward ``max_a Q(s, a)`` instead of ``J*Q``: a reward
+meant for new dynamics rather than for the source's (docs/reward_priors.md).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, get_args
 
 if TYPE_CHECKING:  # annotations only (3.11's typing has them; 3.10 is supported)
     from typing_extensions import Unpack
@@ -27,9 +29,17 @@ from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.scores import BoostedScore, MLPScore, greedy_policy_of_score
 from lfd_torch.trainers.base import Batch, FitResult, Trainer, TrainerOptions, seed_everything
 
-__all__ = ["RegressionHead", "RidgeHead", "TreeHead", "MLPHead", "CSITrainer", "csi_targets"]
+__all__ = [
+    "RegressionHead",
+    "RidgeHead",
+    "TreeHead",
+    "MLPHead",
+    "CSITrainer",
+    "csi_targets",
+    "value_reward",
+]
 
-HeadName = Literal["exact", "ridge", "tree", "mlp"]
+HeadName = Literal["exact", "ridge", "tree", "mlp", "value"]
 
 
 class RegressionHead:
@@ -111,6 +121,19 @@ class MLPHead(RegressionHead):
             return self.net(states).to(torch.float64)
 
 
+def value_reward(q: Tensor) -> Tensor:
+    """The ``value`` head: ``R(s, a) = V_Q(s) = max_b Q(s, b)`` for every ``a``, from a score
+    table ``[S, A]``.
+
+    Not ``J*Q``: on the source dynamics its optimal policy is not the greedy policy of ``Q`` in
+    general (Theorem 2 no longer applies), but it is a state reward that does not contain a
+    shaping by the source kernel, and it is high where the classifier's value is, i.e. along
+    the demonstrations. With the state-only prior it transfers to new dynamics about as well as
+    SCIRL's reward (docs/reward_priors.md). Needs no model.
+    """
+    return q.amax(-1, keepdim=True).expand_as(q).clone()
+
+
 def csi_targets(
     score: nn.Module, batch: Batch, *, heuristic: bool = True
 ) -> tuple[Tensor, Tensor, Tensor]:
@@ -147,8 +170,8 @@ class CSITrainer(Trainer):
 
     Args:
         score_trainer: any trainer returning a score function (Classif, RCAL, boosted RCAL).
-        head: ``exact`` (``J*Q`` with the model), ``ridge``, ``tree``, ``mlp``, or a
-            :class:`RegressionHead` instance.
+        head: ``exact`` (``J*Q`` with the model), ``ridge``, ``tree``, ``mlp``, ``value``
+            (:func:`value_reward`, no model needed), or a :class:`RegressionHead` instance.
         features: the head's input basis (ridge: the run's basis; tree: coordinates).
         heuristic: add the authors' non-expert-action samples (on by default).
         step1: a step-1 result already fitted on the same data (e.g. the RCAL run of the same
@@ -172,9 +195,9 @@ class CSITrainer(Trainer):
         **kwargs: Unpack[TrainerOptions],
     ) -> None:
         super().__init__(**kwargs)
-        if isinstance(head, str) and head not in ("exact", "ridge", "tree", "mlp"):
-            raise ValueError(f"head must be exact, ridge, tree or mlp, got {head!r}")
-        if isinstance(head, str) and head != "exact" and features is None:
+        if isinstance(head, str) and head not in get_args(HeadName):
+            raise ValueError(f"head must be exact, ridge, tree, mlp or value, got {head!r}")
+        if isinstance(head, str) and head not in ("exact", "value") and features is None:
             raise ValueError(f"the {head} head needs features=... (its input basis)")
         self.score_trainer = score_trainer
         self.head = head
@@ -215,6 +238,9 @@ class CSITrainer(Trainer):
                 )
             with torch.no_grad():
                 reward = j_star(mdp, score(all_states).to(torch.float64))  # Eq. (11)
+        elif self.head == "value":
+            with torch.no_grad():
+                reward = value_reward(score(all_states).to(torch.float64))
         else:
             states, actions, targets = csi_targets(score, batch, heuristic=self.heuristic)
             head = self._make_head(batch.n_actions).fit(states, actions, targets)
@@ -236,21 +262,26 @@ class CSITrainer(Trainer):
         head itself (a :class:`~lfd_torch.rewards.RewardNetwork`); either is
         ``result.reward_model``."""
         from lfd_torch.features import ObservationFeatures
-        from lfd_torch.rewards import InverseBellmanReward, RewardNetwork
+        from lfd_torch.rewards import InverseBellmanReward, RewardNetwork, StateValueReward
         from lfd_torch.scores import MLPScore
 
-        if self.head == "exact":
+        if self.head in ("exact", "value"):
             if not (
                 isinstance(score, MLPScore) and isinstance(score.features, ObservationFeatures)
             ):
                 raise ValueError(
-                    "the exact head on vector observations reads step 1's Q-network on "
-                    "transitions: step 1 must be an MLP over ObservationFeatures"
+                    f"the {self.head} head on vector observations reads step 1's Q-network: "
+                    "step 1 must be an MLP over ObservationFeatures"
                 )
+            model = (
+                InverseBellmanReward(score, batch.gamma)
+                if self.head == "exact"
+                else StateValueReward(score)
+            )
             return FitResult(
                 score=score,
                 policy=None,
-                reward_model=InverseBellmanReward(score, batch.gamma),
+                reward_model=model,
                 policy_suffix="_policy",
                 metrics={f"step1_{k}": v for k, v in self.step1_metrics.items() if k == "seconds"},
             )

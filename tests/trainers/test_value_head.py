@@ -1,0 +1,157 @@
+"""CSI's ``value`` head: the state reward ``R(s) = max_a Q(s, a)`` (docs/reward_priors.md).
+
+On tables it is :func:`~lfd_torch.trainers.csi.value_reward` of step 1's score; on vector
+observations a :class:`~lfd_torch.rewards.StateValueReward` over step 1's Q-network, saved as
+``reward.pt``. The CLI's T and T' of a value-head run are recomputed by a dense numpy solve.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+
+from lfd_torch import train
+from lfd_torch.data import sample_env, sample_mdp, uniform_policy
+from lfd_torch.envs import make_garnet
+from lfd_torch.features import ObservationFeatures, TabularFeatures
+from lfd_torch.rewards import LearnedReward, StateValueReward, load_reward
+from lfd_torch.scores import LinearScore, MLPScore
+from lfd_torch.trainers import Batch, ClassifTrainer, CSITrainer
+from lfd_torch.trainers.csi import value_reward
+
+
+def dense_t(mdp_file: Path, learned: np.ndarray) -> float:
+    """T of a reward table re-optimised on ``mdp_file`` by dense value iteration in numpy."""
+    with np.load(mdp_file, allow_pickle=False) as f:
+        ns, probs, r, gamma = f["next_states"], f["probs"], f["reward"], float(f["gamma"])
+    s, a, _ = ns.shape
+    p = np.zeros((s, a, s))
+    for i in range(s):
+        for j in range(a):
+            np.add.at(p[i, j], ns[i, j], probs[i, j])
+
+    def q_star(rew: np.ndarray) -> np.ndarray:
+        q = np.zeros_like(rew)
+        for _ in range(20_000):
+            new = rew + gamma * p @ q.max(1)
+            if np.abs(new - q).max() < 1e-13 * (1 + np.abs(new).max()):
+                return new
+            q = new
+        raise AssertionError("value iteration did not converge")
+
+    q = q_star(learned)
+    best = q >= q.max(1, keepdims=True) - 1e-9 * (1 + np.abs(q).max())
+    pi = best / best.sum(1, keepdims=True)
+    v_a = np.linalg.solve(np.eye(s) - gamma * np.einsum("sa,sat->st", pi, p), (pi * r).sum(1))
+    v_e = q_star(r).max(1)
+    return float(np.abs(v_e - v_a).mean() / np.abs(v_e).mean())
+
+
+def test_value_reward_by_hand() -> None:
+    q = torch.tensor([[1.0, 3.0, -2.0], [2.0, 0.0, 2.0]], dtype=torch.float64)
+    expected = torch.tensor([[3.0, 3.0, 3.0], [2.0, 2.0, 2.0]], dtype=torch.float64)
+    torch.testing.assert_close(value_reward(q), expected, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("with_model", [True, False])
+def test_the_value_head_is_step_1s_value_with_or_without_the_model(with_model: bool) -> None:
+    """``reward[s, a] = max_b Q(s, b)`` of step 1's score for every action, and the head never
+    reads the model (``mdp=None`` works)."""
+    garnet = make_garnet(1, seed=4)
+    rng = np.random.default_rng(0)
+    expert = sample_mdp(garnet.mdp, garnet.expert_policy, n_trajectories=3, horizon=8, rng=rng)
+    rand = uniform_policy(garnet.n_states, garnet.n_actions)
+    nonexpert = sample_mdp(garnet.mdp, rand, n_trajectories=20, horizon=3, rng=rng)
+    batch = Batch(expert, expert + nonexpert, garnet.n_actions, 0.9, garnet.n_states)
+    features = TabularFeatures(garnet.n_states)
+    step1 = ClassifTrainer(score=LinearScore(features, garnet.n_actions), steps=30).fit(batch)
+    result = CSITrainer(score_trainer=ClassifTrainer(), head="value", step1=step1).fit(
+        batch, mdp=garnet.mdp if with_model else None
+    )
+    with torch.no_grad():
+        q = step1.score(torch.arange(garnet.n_states)).to(torch.float64)
+    torch.testing.assert_close(result.reward, q.max(-1, keepdim=True).values.expand_as(q))
+    assert bool((result.reward == result.reward[:, :1]).all())  # state-only
+
+
+@pytest.mark.parametrize("model", [[], ["--no-known-dynamics"]])
+def test_cli_value_head_scores_equal_a_dense_recomputation(tmp_path: Path, model) -> None:
+    out = tmp_path / "r"
+    argv = ["--algo", "csi", "--csi-head", "value", "--constraint", "state-only", *model]
+    argv += ["--n-dims", "1", "--garnet-seed", "9601", "--transfer-seed", "19601", "--score"]
+    argv += ["linear", "--no-progress", "--out", str(out)]
+    assert train.main(argv) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert json.loads((out / "config.json").read_text())["csi_head"] == "value"
+    reward = np.load(out / "reward.npy", allow_pickle=False)
+    np.testing.assert_array_equal(reward, np.repeat(reward[:, :1], reward.shape[1], axis=1))
+    assert metrics["T"] == pytest.approx(dense_t(out / "mdp.npz", reward), abs=1e-9)
+    assert metrics["T_transfer"] == pytest.approx(
+        dense_t(out / "mdp_transfer.npz", reward), abs=1e-9
+    )
+
+
+def test_state_value_reward_reads_the_networks_max_and_round_trips(tmp_path: Path) -> None:
+    net = MLPScore(
+        ObservationFeatures(4), 2, hidden=(8,), generator=torch.Generator().manual_seed(0)
+    )
+    model = StateValueReward(net)
+    obs = torch.randn(5, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        v = net(obs).to(torch.float64).max(-1).values
+        torch.testing.assert_close(model.table(obs), v[:, None].expand(-1, 2))
+        onehot = torch.eye(2, dtype=torch.float64)[[0, 1, 1, 0, 1]]
+        torch.testing.assert_close(model(obs, onehot), v)
+    model.save(tmp_path / "reward.pt")
+    again = load_reward(tmp_path / "reward.pt")
+    assert isinstance(again, StateValueReward)
+    with torch.no_grad():
+        torch.testing.assert_close(again.table(obs), model.table(obs), rtol=0, atol=0)
+    env = LearnedReward(gymnasium.make("CartPole-v1"), again)
+    x, _ = env.reset(seed=2)
+    for t in range(5):
+        with torch.no_grad():
+            expected = float(net(torch.as_tensor(x, dtype=torch.float64)[None]).max())
+        x, r, terminated, _, info = env.step(t % 2)
+        assert r == pytest.approx(expected, abs=1e-12) and info["true_reward"] == 1.0
+        if terminated:
+            break
+
+
+def _controller(obs: np.ndarray, rng: np.random.Generator | None = None) -> int:
+    return int(3 * obs[2] + obs[3] + 0.1 * obs[0] + 0.3 * obs[1] > 0)
+
+
+def test_cli_value_head_on_cartpole_writes_a_state_value_reward(tmp_path: Path) -> None:
+    demos = tmp_path / "cartpole.npz"
+    env = gymnasium.make("CartPole-v1")
+    sample_env(env, _controller, n_trajectories=2, horizon=30, rng=0).save(demos)
+    out = tmp_path / "r"
+    flags = ["--env", "CartPole-v1", "--demos", str(demos), "--score", "mlp", "--steps", "20"]
+    flags += ["--algo", "csi", "--csi-head", "value", "--no-reoptimise", "--eval-episodes", "2"]
+    assert train.main([*flags, "--no-progress", "--out", str(out)]) == 0
+    model = load_reward(out / "reward.pt")
+    assert isinstance(model, StateValueReward)
+    q = MLPScore(ObservationFeatures(4), 2)
+    q.load_state_dict(torch.load(out / "score.pt", weights_only=True))
+    obs = torch.randn(6, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        torch.testing.assert_close(model.table(obs)[:, 0], q(obs).to(torch.float64).max(-1).values)
+
+
+def test_cli_value_head_on_observations_needs_a_q_network(tmp_path: Path, capsys) -> None:
+    demos = tmp_path / "cartpole.npz"
+    env = gymnasium.make("CartPole-v1")
+    sample_env(env, _controller, n_trajectories=1, horizon=10, rng=0).save(demos)
+    out = tmp_path / "r"
+    argv = ["--env", "CartPole-v1", "--demos", str(demos), "--score", "linear", "--algo", "csi"]
+    argv += ["--csi-head", "value", "--no-reoptimise", "--no-progress", "--out", str(out)]
+    assert train.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "--csi-head value on vector observations reads a Q-network" in err
+    assert not out.exists()
