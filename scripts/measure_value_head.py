@@ -13,8 +13,9 @@ section 9):
   for what "reward where the expert goes" alone is worth).
 
 Every T and T' of a run is printed next to its recomputation from the run directory alone
-(``mdp.npz``, ``mdp_transfer.npz``, ``reward.npy``) by dense value iteration in numpy. The table
-gives mean ± std over Garnets and, against SCIRL, the paired mean difference with its 95%
+(``mdp.npz``, ``mdp_transfer.npz``, ``reward.npy``) by dense value iteration in numpy, with the
+correlation over states of the reward's state part (``mean_a R``) with R_E. The table gives
+mean ± std over Garnets and, against SCIRL, the paired mean difference with its 95%
 Garnet-bootstrap interval and the number of Garnets where the learner is lower:
 
     python scripts/measure_value_head.py --garnets $(seq 9500 9515)
@@ -78,6 +79,14 @@ def dense_t(mdp_file: Path, learned: np.ndarray) -> float:
     return float(np.abs(v_e - v_a).mean() / np.abs(v_e).mean())
 
 
+def corr_with_true(mdp_file: Path, learned: np.ndarray) -> float:
+    """Correlation over states of ``mean_a learned`` with the true reward's state part."""
+    with np.load(mdp_file, allow_pickle=False) as f:
+        r_e = f["reward"].mean(-1)
+    state = learned.mean(-1) if learned.ndim == 2 else learned
+    return float(np.corrcoef(state, r_e)[0, 1])
+
+
 def bootstrap(d: np.ndarray, n: int = 10_000, seed: int = 0) -> tuple[float, float]:
     """95% interval of the mean of ``d`` over Garnets resampled with replacement."""
     rng = np.random.default_rng(seed)
@@ -92,7 +101,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=None, help="write every number here")
     args = parser.parse_args()
     model = [] if args.known_dynamics else ["--no-known-dynamics"]
-    rows: dict[str, list[tuple[float, float]]] = {}
+    rows: dict[str, list[tuple[float, float, float]]] = {}
     worst = 0.0  # the largest gap between the CLI's numbers and the dense recomputation
     with tempfile.TemporaryDirectory() as tmp:
         for g in args.garnets:
@@ -105,25 +114,31 @@ def main() -> None:
                 reward = np.load(out / "reward.npy", allow_pickle=False)
                 dense = dense_t(out / "mdp.npz", reward), dense_t(out / "mdp_transfer.npz", reward)
                 worst = max(worst, abs(m["T"] - dense[0]), abs(m["T_transfer"] - dense[1]))
-                rows.setdefault(name, []).append((m["T"], m["T_transfer"]))
+                corr = corr_with_true(out / "mdp.npz", reward)
+                rows.setdefault(name, []).append((m["T"], m["T_transfer"], corr))
                 print(
                     f"Garnet {g} {name}: T {m['T']:.4f} (dense {dense[0]:.4f}), "
-                    f"T' {m['T_transfer']:.4f} (dense {dense[1]:.4f})",
+                    f"T' {m['T_transfer']:.4f} (dense {dense[1]:.4f}), corr(R, R_E) {corr:+.2f}",
                     flush=True,
                 )
                 if name == "scirl":  # the same D_E as every run of this Garnet
                     expert = train.make_problem(parse_config([*flags, *common])).expert
                     counts = np.bincount(expert.states.numpy(), minlength=reward.shape[0])
-                    t = dense_t(out / "mdp.npz", counts.astype(np.float64))
-                    t2 = dense_t(out / "mdp_transfer.npz", counts.astype(np.float64))
-                    rows.setdefault("counts", []).append((t, t2))
+                    counts = counts.astype(np.float64)
+                    t = dense_t(out / "mdp.npz", counts)
+                    t2 = dense_t(out / "mdp_transfer.npz", counts)
+                    corr = corr_with_true(out / "mdp.npz", counts)
+                    rows.setdefault("counts", []).append((t, t2, corr))
                     print(f"Garnet {g} counts: T {t:.4f}, T' {t2:.4f}", flush=True)
 
     setting = "known dynamics" if args.known_dynamics else "without the model"
     print(f"\n{len(args.garnets)} Garnets {args.garnets[0]}..{args.garnets[-1]}, {setting}")
     print(f"largest |CLI - dense numpy| over every T and T': {worst:.2e}")
     base = np.array(rows["scirl"])
-    print("learner | T mean ± std | T' mean ± std | T - T(SCIRL) [95%] | T' - T'(SCIRL) [95%]")
+    print(
+        "learner | T mean ± std | T' mean ± std | T - T(SCIRL) [95%] | T' - T'(SCIRL) [95%] "
+        "| corr(R, R_E)"
+    )
     for name, pairs in rows.items():
         v = np.array(pairs)
         cells = [f"{v[:, k].mean():.3f} ± {v[:, k].std():.3f}" for k in (0, 1)]
@@ -131,6 +146,7 @@ def main() -> None:
             d = v[:, k] - base[:, k]
             lo, hi = bootstrap(d)
             cells.append(f"{d.mean():+.3f} [{lo:+.3f}, {hi:+.3f}] lower on {(d < 0).sum()}")
+        cells.append(f"{v[:, 2].mean():+.2f}")
         print(f"{name} | " + " | ".join(cells))
     if args.json is not None:
         payload = {"garnets": args.garnets, "known_dynamics": args.known_dynamics, "rows": rows}
