@@ -62,11 +62,19 @@ ALGORITHMS: tuple[str, ...] = (
 
 
 # lines a sweep may add (--algorithms, --constraints), not in the paper's figures: CSI over
-# linear RCAL's score function (the head as CSI's)
-EXTRA_ALGORITHMS: tuple[str, ...] = ("CSI-linear",)
+# linear RCAL's score function (the head as CSI's), and CSI with the value head (the state
+# reward max_a Q, docs/reward_priors.md) over boosted or linear RCAL
+EXTRA_ALGORITHMS: tuple[str, ...] = ("CSI-linear", "CSI-value", "CSI-linear-value")
 
 # the RCAL-family lines a reward prior can be added to: "CSI+state-only", "RCAL-linear+l2:1"
-CONSTRAINABLE: tuple[str, ...] = ("RCAL", "RCAL-linear", "CSI", "CSI-linear")
+CONSTRAINABLE: tuple[str, ...] = (
+    "RCAL",
+    "RCAL-linear",
+    "CSI",
+    "CSI-linear",
+    "CSI-value",
+    "CSI-linear-value",
+)
 
 
 def constrained_lines(constraints: tuple[str, ...]) -> tuple[str, ...]:
@@ -113,6 +121,13 @@ def algorithm_overrides(name: str, fig: FigureSpec) -> dict[str, Any]:
             "csi_score": "rcal",
             "score": "linear",
             "csi_head": "exact" if fig.known_dynamics else "tree",
+        },
+        "CSI-value": {"algo": "csi", "csi_score": "rcal", "score": "boosted", "csi_head": "value"},
+        "CSI-linear-value": {
+            "algo": "csi",
+            "csi_score": "rcal",
+            "score": "linear",
+            "csi_head": "value",
         },
         "SCIRL": {"algo": "scirl"},
         "Proj": {"algo": "proj"},

@@ -40,7 +40,16 @@ __all__ = [
 
 PathLike = str | os.PathLike[str]
 
-IRL_LINES: tuple[str, ...] = ("CSI", "CSI-linear", "SCIRL", "Proj", "MWAL", "MMP")
+IRL_LINES: tuple[str, ...] = (
+    "CSI",
+    "CSI-linear",
+    "CSI-value",
+    "CSI-linear-value",
+    "SCIRL",
+    "Proj",
+    "MWAL",
+    "MMP",
+)
 """The lines whose output is a reward (re-optimised on a target); the others are policies."""
 
 # score -> (summary column, per-Garnet key, what the target is)

@@ -155,3 +155,41 @@ def test_cli_value_head_on_observations_needs_a_q_network(tmp_path: Path, capsys
     err = capsys.readouterr().err
     assert "--csi-head value on vector observations reads a Q-network" in err
     assert not out.exists()
+
+
+def test_value_lines_in_sweeps_are_csi_with_the_value_head_and_irl_in_transfer() -> None:
+    from lfd_torch.experiments.figures import FIGURES, algorithm_overrides
+    from lfd_torch.experiments.transfer import is_irl
+
+    for fig in (FIGURES[7], FIGURES[8]):  # with and without the model: the same head
+        line = algorithm_overrides("CSI-linear-value+state-only", fig)
+        assert (line["algo"], line["score"], line["csi_head"]) == ("csi", "linear", "value")
+        assert line["constraint"] == ["state-only"]
+        assert algorithm_overrides("CSI-value", fig)["score"] == "boosted"
+    assert is_irl("CSI-linear-value+state-only") and is_irl("CSI-value")
+
+
+def test_a_value_line_in_a_transfer_unit_equals_its_own_run() -> None:
+    """CSI-linear-value+state-only in a transfer unit (its RCAL step fitted as a hidden line
+    first) gives the T and T_transfer of ``fit_problem`` on the same config and data."""
+    import dataclasses
+
+    from lfd_torch.experiments.figures import Sweep
+    from lfd_torch.experiments.runner import Unit, run_unit, transfer_seed, unit_config, unit_data
+    from lfd_torch.train import Evaluator, fit_problem, garnet_problem
+
+    name = "CSI-linear-value+state-only"
+    sweep = Sweep(
+        figures=(7,), algorithms=(name,), h_grid=(10,), n_garnets=1, n_datasets=1, steps=30
+    )
+    sweep = dataclasses.replace(sweep, transfer=True)
+    unit = Unit(7, 0, 0)
+    (record,) = run_unit(sweep, unit, "x")
+    cfg = unit_config(sweep, unit, name, 10)
+    garnet = make_garnet(2, gamma=sweep.gamma, seed=0)
+    problem = garnet_problem(garnet, *unit_data(sweep, unit, garnet, 10), sweep.gamma)
+    result, m = fit_problem(cfg, problem, evaluator=Evaluator(garnet.mdp))
+    assert bool((result.reward == result.reward[:, :1]).all())
+    assert record["T"] == pytest.approx(m["T"], abs=1e-9)
+    target = Evaluator(garnet.transferred(seed=transfer_seed(0)).mdp)
+    assert record["T_transfer"] == pytest.approx(target.output(result), abs=1e-9)
