@@ -81,7 +81,7 @@ class TrainConfig:
     csi_head: CSIHead | None = _f(
         None,
         "CSI step 2 (default: exact with known dynamics, else ridge); value is the state reward "
-        "R(s) = max_a Q(s, a), which transfers to new dynamics (docs/reward_priors.md)",
+        "R(s) = max_a Q(s, a) (docs/reward_priors.md measures its transfer)",
         choices=get_args(CSIHead),
     )
     csi_heuristic: bool = _f(True, "CSI: add the authors' samples for non-expert actions")

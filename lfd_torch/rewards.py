@@ -1,13 +1,15 @@
 """Learned rewards on continuous tasks: the network, a Gymnasium wrapper, and re-optimisation.
 
-CSI's step 2 on vector observations is an MLP regression head: ``R(s, a)`` is the ``a``-th
-output of a network over the observation. :class:`RewardNetwork` is that head as a module with a
-documented input, ``forward(obs [N, obs_dim], action_onehot [N, A]) -> [N]``, saved as
-``reward.pt`` (a dict of tensors and plain values, loadable with ``torch.load(path,
-weights_only=True)``). :class:`LearnedReward` is a ``gymnasium.Wrapper`` that replaces the env's
-reward by the network's, so that any RL agent can re-optimise it; :func:`reoptimise` does that
-with stable-baselines3's DQN and rl-zoo3's hyperparameters for the task (the ``rl`` extra), and
-scores the agent's greedy policy by the env's true return (docs/spec.md section 10).
+CSI's step 2 on vector observations reads step 1's Q-network (:class:`InverseBellmanReward`,
+the exact head; :class:`StateValueReward`, the value head) or is an MLP regression head:
+``R(s, a)`` is the ``a``-th output of a network over the observation. :class:`RewardNetwork` is
+that head as a module with a documented input, ``forward(obs [N, obs_dim], action_onehot [N,
+A]) -> [N]``, saved as ``reward.pt`` (a dict of tensors and plain values, loadable with
+``torch.load(path, weights_only=True)``). :class:`LearnedReward` is a ``gymnasium.Wrapper``
+that replaces the env's reward by the network's, so that any RL agent can re-optimise it;
+:func:`reoptimise` does that with stable-baselines3's DQN and rl-zoo3's hyperparameters for the
+task (the ``rl`` extra), and scores the agent's greedy policy by the env's true return
+(docs/spec.md section 10).
 """
 
 from __future__ import annotations

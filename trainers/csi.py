@@ -128,8 +128,8 @@ def value_reward(q: Tensor) -> Tensor:
     Not ``J*Q``: on the source dynamics its optimal policy is not the greedy policy of ``Q`` in
     general (Theorem 2 no longer applies), but it is a state reward that does not contain a
     shaping by the source kernel, and it is high where the classifier's value is, i.e. along
-    the demonstrations. With the state-only prior it transfers to new dynamics about as well as
-    SCIRL's reward (docs/reward_priors.md). Needs no model.
+    the demonstrations. On d=2 Garnets with the model and the state-only prior it transfers to
+    new dynamics about as well as SCIRL's reward (docs/reward_priors.md). Needs no model.
     """
     return q.amax(-1, keepdim=True).expand_as(q).clone()
 
@@ -258,8 +258,9 @@ class CSITrainer(Trainer):
     def _finish_continuous(self, score: nn.Module, batch: Batch) -> FitResult:
         """Vector observations: no reward table. The ``exact`` head's reward is step 1's
         Q-network read on transitions, ``Q(s, a) - gamma (1 - terminated) max_b Q(s', b)`` (an
-        :class:`~lfd_torch.rewards.InverseBellmanReward`: no regression); the MLP head's is the
-        head itself (a :class:`~lfd_torch.rewards.RewardNetwork`); either is
+        :class:`~lfd_torch.rewards.InverseBellmanReward`: no regression); the ``value`` head's
+        its maximum over actions (a :class:`~lfd_torch.rewards.StateValueReward`); the MLP
+        head's is the head itself (a :class:`~lfd_torch.rewards.RewardNetwork`); each is
         ``result.reward_model``."""
         from lfd_torch.features import ObservationFeatures
         from lfd_torch.rewards import InverseBellmanReward, RewardNetwork, StateValueReward

@@ -80,20 +80,30 @@ def test_the_value_head_is_step_1s_value_with_or_without_the_model(with_model: b
 
 
 @pytest.mark.parametrize("model", [[], ["--no-known-dynamics"]])
-def test_cli_value_head_scores_equal_a_dense_recomputation(tmp_path: Path, model) -> None:
+def test_cli_value_head_is_the_scores_max_and_scores_equal_a_dense_recomputation(
+    tmp_path: Path, model
+) -> None:
+    """``reward.npy`` is ``max_a`` of the saved score (``score.pt``, a tabular linear score),
+    and the CLI's T and T' of it equal a dense numpy solve, on a d=2 Garnet where neither is 0."""
     out = tmp_path / "r"
     argv = ["--algo", "csi", "--csi-head", "value", "--constraint", "state-only", *model]
-    argv += ["--n-dims", "1", "--garnet-seed", "9601", "--transfer-seed", "19601", "--score"]
-    argv += ["linear", "--no-progress", "--out", str(out)]
+    argv += ["--n-dims", "2", "--garnet-seed", "9601", "--transfer-seed", "19601", "--score"]
+    argv += ["linear", "--steps", "60", "--no-progress", "--out", str(out)]
     assert train.main(argv) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert json.loads((out / "config.json").read_text())["csi_head"] == "value"
     reward = np.load(out / "reward.npy", allow_pickle=False)
-    np.testing.assert_array_equal(reward, np.repeat(reward[:, :1], reward.shape[1], axis=1))
-    assert metrics["T"] == pytest.approx(dense_t(out / "mdp.npz", reward), abs=1e-9)
-    assert metrics["T_transfer"] == pytest.approx(
-        dense_t(out / "mdp_transfer.npz", reward), abs=1e-9
-    )
+    n_states, n_actions = reward.shape
+    score = LinearScore(TabularFeatures(n_states), n_actions)
+    score.load_state_dict(torch.load(out / "score.pt", weights_only=True))
+    with torch.no_grad():
+        q = score(torch.arange(n_states)).to(torch.float64).numpy()
+    np.testing.assert_allclose(reward, np.repeat(q.max(1, keepdims=True), n_actions, 1), atol=1e-12)
+    assert not np.allclose(reward, np.repeat(q.mean(1, keepdims=True), n_actions, 1))
+    t, t2 = dense_t(out / "mdp.npz", reward), dense_t(out / "mdp_transfer.npz", reward)
+    assert min(t, t2) > 0.01  # a Garnet where the scores say something
+    assert metrics["T"] == pytest.approx(t, abs=1e-9)
+    assert metrics["T_transfer"] == pytest.approx(t2, abs=1e-9)
 
 
 def test_state_value_reward_reads_the_networks_max_and_round_trips(tmp_path: Path) -> None:
