@@ -20,9 +20,11 @@ import numpy as np
 from lfd_torch import train
 
 
-def dense_t(run: Path) -> float:
-    """T of the run's reward re-optimised on its Garnet, by dense value iteration in numpy."""
-    with np.load(run / "mdp.npz", allow_pickle=False) as f:
+def reward_t(mdp_file: Path, learned: np.ndarray) -> float:
+    """T of a learned reward table (``[S, A]`` or ``[S]``) re-optimised on the MDP of
+    ``mdp_file``, by dense value iteration in numpy (the greedy set's uniform policy scored by a
+    direct linear solve)."""
+    with np.load(mdp_file, allow_pickle=False) as f:
         ns, probs, r, gamma = f["next_states"], f["probs"], f["reward"], float(f["gamma"])
     s, a, _ = ns.shape
     p = np.zeros((s, a, s))
@@ -32,14 +34,13 @@ def dense_t(run: Path) -> float:
 
     def q_star(rew: np.ndarray) -> np.ndarray:
         q = np.zeros_like(rew)
-        for _ in range(10_000):
+        for _ in range(20_000):
             new = rew + gamma * p @ q.max(1)
-            if np.abs(new - q).max() < 1e-13:
+            if np.abs(new - q).max() < 1e-13 * (1 + np.abs(new).max()):
                 return new
             q = new
         raise RuntimeError("value iteration did not converge")
 
-    learned = np.load(run / "reward.npy", allow_pickle=False)
     if learned.ndim == 1:
         learned = np.repeat(learned[:, None], a, axis=1)
     q = q_star(learned)
@@ -49,6 +50,11 @@ def dense_t(run: Path) -> float:
     v_a = np.linalg.solve(np.eye(s) - gamma * p_pi, (pi * r).sum(1))
     v_e = q_star(r).max(1)
     return float(np.abs(v_e - v_a).mean() / np.abs(v_e).mean())
+
+
+def dense_t(run: Path) -> float:
+    """T of the run's reward re-optimised on its Garnet, by dense value iteration in numpy."""
+    return reward_t(run / "mdp.npz", np.load(run / "reward.npy", allow_pickle=False))
 
 
 def main() -> None:

@@ -30,6 +30,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from measure_state_only import reward_t as dense_t  # scripts/ is the script's sys.path[0]
 
 from lfd_torch import train
 from lfd_torch.config import parse_config
@@ -40,43 +41,6 @@ RUNS: dict[str, list[str]] = {
     "csi-state-value": ["--algo", "csi", "--constraint", "state-only", "--csi-head", "value"],
     "csi-value": ["--algo", "csi", "--csi-head", "value"],
 }
-
-
-def _dense_kernel(path: Path) -> tuple[np.ndarray, np.ndarray, float]:
-    with np.load(path, allow_pickle=False) as f:
-        ns, probs, r, gamma = f["next_states"], f["probs"], f["reward"], float(f["gamma"])
-    s, a, _ = ns.shape
-    p = np.zeros((s, a, s))
-    for i in range(s):
-        for j in range(a):
-            np.add.at(p[i, j], ns[i, j], probs[i, j])
-    return p, r, gamma
-
-
-def dense_t(mdp_file: Path, learned: np.ndarray) -> float:
-    """T of ``learned`` re-optimised on the MDP of ``mdp_file``, by dense value iteration (the
-    greedy set's uniform policy scored by a direct linear solve)."""
-    p, r, gamma = _dense_kernel(mdp_file)
-    s, a, _ = p.shape
-
-    def q_star(rew: np.ndarray) -> np.ndarray:
-        q = np.zeros_like(rew)
-        for _ in range(20_000):
-            new = rew + gamma * p @ q.max(1)
-            if np.abs(new - q).max() < 1e-13 * (1 + np.abs(new).max()):
-                return new
-            q = new
-        raise RuntimeError("value iteration did not converge")
-
-    if learned.ndim == 1:
-        learned = np.repeat(learned[:, None], a, axis=1)
-    q = q_star(learned)
-    best = q >= q.max(1, keepdims=True) - 1e-9 * (1 + np.abs(q).max())
-    pi = best / best.sum(1, keepdims=True)
-    p_pi = np.einsum("sa,sat->st", pi, p)
-    v_a = np.linalg.solve(np.eye(s) - gamma * p_pi, (pi * r).sum(1))
-    v_e = q_star(r).max(1)
-    return float(np.abs(v_e - v_a).mean() / np.abs(v_e).mean())
 
 
 def corr_with_true(mdp_file: Path, learned: np.ndarray) -> float:

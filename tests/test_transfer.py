@@ -16,6 +16,10 @@ import pytest
 
 from lfd_torch import train
 from lfd_torch.envs import make_garnet
+from tests.dense_solver import criterion as _t
+from tests.dense_solver import dense as _dense
+from tests.dense_solver import greedy as _greedy
+from tests.dense_solver import q_star as _q_star
 
 FAST = [
     "--steps",
@@ -26,44 +30,6 @@ FAST = [
     "--nonexpert-trajectories",
     "50",
 ]
-
-
-def _dense(npz: Path) -> tuple[np.ndarray, np.ndarray, float]:
-    with np.load(npz, allow_pickle=False) as f:
-        ns, probs, reward, gamma = f["next_states"], f["probs"], f["reward"], float(f["gamma"])
-    s, a, _ = ns.shape
-    p = np.zeros((s, a, s))
-    for i in range(s):
-        for j in range(a):
-            np.add.at(p[i, j], ns[i, j], probs[i, j])
-    return p, reward, gamma
-
-
-def _q_star(p: np.ndarray, r: np.ndarray, gamma: float) -> np.ndarray:
-    q = np.zeros_like(r)
-    for _ in range(5000):
-        new = r + gamma * p @ q.max(1)
-        if np.abs(new - q).max() < 1e-13:
-            return new
-        q = new
-    raise AssertionError("value iteration did not converge")
-
-
-def _value(p: np.ndarray, r: np.ndarray, gamma: float, pi: np.ndarray) -> np.ndarray:
-    p_pi = np.einsum("sa,sat->st", pi, p)
-    r_pi = (pi * r).sum(1)
-    return np.linalg.solve(np.eye(len(r)) - gamma * p_pi, r_pi)
-
-
-def _greedy(q: np.ndarray) -> np.ndarray:
-    tol = 1e-9 * (1 + np.abs(q).max())
-    best = q >= q.max(1, keepdims=True) - tol
-    return best / best.sum(1, keepdims=True)
-
-
-def _t(p: np.ndarray, r: np.ndarray, gamma: float, pi: np.ndarray) -> float:
-    v_e = _q_star(p, r, gamma).max(1)
-    return float(np.abs(v_e - _value(p, r, gamma, pi)).mean() / np.abs(v_e).mean())
 
 
 @pytest.mark.parametrize(

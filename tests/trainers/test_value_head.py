@@ -23,33 +23,7 @@ from lfd_torch.rewards import LearnedReward, StateValueReward, load_reward
 from lfd_torch.scores import LinearScore, MLPScore
 from lfd_torch.trainers import Batch, ClassifTrainer, CSITrainer
 from lfd_torch.trainers.csi import value_reward
-
-
-def dense_t(mdp_file: Path, learned: np.ndarray) -> float:
-    """T of a reward table re-optimised on ``mdp_file`` by dense value iteration in numpy."""
-    with np.load(mdp_file, allow_pickle=False) as f:
-        ns, probs, r, gamma = f["next_states"], f["probs"], f["reward"], float(f["gamma"])
-    s, a, _ = ns.shape
-    p = np.zeros((s, a, s))
-    for i in range(s):
-        for j in range(a):
-            np.add.at(p[i, j], ns[i, j], probs[i, j])
-
-    def q_star(rew: np.ndarray) -> np.ndarray:
-        q = np.zeros_like(rew)
-        for _ in range(20_000):
-            new = rew + gamma * p @ q.max(1)
-            if np.abs(new - q).max() < 1e-13 * (1 + np.abs(new).max()):
-                return new
-            q = new
-        raise AssertionError("value iteration did not converge")
-
-    q = q_star(learned)
-    best = q >= q.max(1, keepdims=True) - 1e-9 * (1 + np.abs(q).max())
-    pi = best / best.sum(1, keepdims=True)
-    v_a = np.linalg.solve(np.eye(s) - gamma * np.einsum("sa,sat->st", pi, p), (pi * r).sum(1))
-    v_e = q_star(r).max(1)
-    return float(np.abs(v_e - v_a).mean() / np.abs(v_e).mean())
+from tests.dense_solver import reward_t as dense_t
 
 
 def test_value_reward_by_hand() -> None:
