@@ -68,7 +68,11 @@ class TrainConfig:
     expert_horizon: int = _f(50, "H_E: transitions per expert trajectory")
     nonexpert_trajectories: int = _f(200, "L_NE: random-policy trajectories")
     nonexpert_horizon: int = _f(5, "H_NE: transitions per random trajectory")
-    lam: float = _f(0.1, "RCAL's lambda on mean |J*Q|")
+    lam: float | None = _f(
+        None,
+        "RCAL's lambda on mean |J*Q| (default: 0.1, the paper's, for linear and boosted scores; "
+        "0.01 for --score mlp)",
+    )
     constraint: list[str] = field(
         default_factory=list,
         metadata={

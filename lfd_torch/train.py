@@ -125,9 +125,27 @@ def _split_constraint(text: str) -> tuple[str, float]:
     return text, CONSTRAINT_WEIGHTS.get(text, 1.0)
 
 
+LAM_DEFAULT = 0.1
+"""RCAL's lambda for linear and boosted scores: the paper's (SPEC section 7)."""
+
+MLP_LAM_DEFAULT = 0.01
+"""RCAL's lambda for ``--score mlp``. Chosen on the control-task benchmark (docs/control.md):
+with 0.1 the penalty over D_NE flattens the Q-network where there is no expert data, and
+RCAL-MLP scored 0.004 from one LunarLander episode (0.54 with 0.01); over the benchmark's 13
+settings the mean normalised score went from 0.76 to 0.86."""
+
+
+def default_lam(cfg: TrainConfig) -> float:
+    """``--lam``, else the default of the run's score function."""
+    if cfg.lam is not None:
+        return cfg.lam
+    return MLP_LAM_DEFAULT if cfg.score == "mlp" else LAM_DEFAULT
+
+
 def rcal_lam(cfg: TrainConfig) -> float:
-    """RCAL's lambda: ``--constraint l1:W`` when given (the last one), else ``--lam``."""
-    lam = cfg.lam
+    """RCAL's lambda: ``--constraint l1:W`` when given (the last one), else ``--lam`` (its
+    default: :func:`default_lam`)."""
+    lam = default_lam(cfg)
     for text in cfg.constraint:
         name, weight = _split_constraint(text)
         if name == "l1":
@@ -812,13 +830,14 @@ def eval_seed(cfg: TrainConfig) -> int:
 
 def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
     """``cfg`` with the defaults the run chose written out (``config.json``): the run directory,
-    the optimiser, its steps and ``lr``, the evaluation seed and, for CSI, the head
+    the optimiser, its steps and ``lr``, RCAL's lambda, the evaluation seed and, for CSI, the head
     (``logdir`` None stays None: the run directory, wherever it is). Fed back with another
     ``out`` it reproduces the run."""
     return dataclasses.replace(
         cfg,
         out=str(out),
         **resolved_optim(cfg),
+        lam=default_lam(cfg),
         eval_seed=eval_seed(cfg) if problem.env is not None else cfg.eval_seed,
         csi_head=csi_head(cfg, problem) if cfg.algo == "csi" else cfg.csi_head,
     )
@@ -884,7 +903,7 @@ def check_config(cfg: TrainConfig) -> None:
             raise UsageError(f"--{name.replace('_', '-')} {value}: must be a finite number")
     if not 0 <= cfg.gamma < 1:
         raise UsageError(f"--gamma {cfg.gamma}: must be in [0, 1)")
-    if cfg.lam < 0:
+    if cfg.lam is not None and cfg.lam < 0:
         raise UsageError(f"--lam {cfg.lam}: must be >= 0")
     if cfg.lr is not None and cfg.lr <= 0:
         raise UsageError(f"--lr {cfg.lr}: must be > 0")

@@ -424,3 +424,30 @@ def test_help_and_a_bad_flag_are_answered_without_importing_torch() -> None:
             [sys.executable, "-c", probe.format(flag=flag)], capture_output=True, text=True
         )
         assert done.stdout.strip().splitlines()[-1] == f"exit {code} False", done.stderr
+
+
+@pytest.mark.parametrize(
+    ("flags", "lam"),
+    [
+        ([], 0.01),  # --score mlp: the MLP default
+        (["--lam", "0.3"], 0.3),
+        (["--score", "linear"], 0.1),  # the paper's, for linear scores
+    ],
+)
+def test_rcal_lambda_defaults_by_score_and_is_written_out(
+    demos: Path, tmp_path: Path, capsys, flags: list[str], lam: float
+) -> None:
+    """``--lam`` left out is 0.01 for an MLP Q-network and 0.1 otherwise; ``config.json``
+    holds the value used, and the trainer receives it."""
+    from lfd_torch.config import parse_config
+    from lfd_torch.logging import RunLogger
+
+    out = tmp_path / "r"
+    argv = ["--demos", str(demos), *FAST, "--algo", "rcal", *flags]
+    assert _run([*argv, "--eval-episodes", "1", "--out", str(out)], capsys)[0] == 0
+    assert json.loads((out / "config.json").read_text())["lam"] == lam
+    cfg = parse_config(argv)
+    trainer = train.make_trainer(cfg, train.make_problem(cfg), RunLogger(None))
+    assert trainer.lam == lam
+    garnet = parse_config(["--algo", "rcal"])  # a Garnet run, linear by default
+    assert train.rcal_lam(garnet) == 0.1
