@@ -342,7 +342,7 @@ def test_linear_score_run_directory_is_consistent(
         table = score(torch.arange(garnet.n_states)).numpy()
     assert np.array_equal(policy, _np_greedy(table))
     # config.json: the flags passed, the defaults the run resolved (the run directory, the
-    # subgradient's step scale 3), every other field at its dataclass default
+    # subgradient's step scale 3, RCAL's lambda), every other field at its dataclass default
     config = json.loads((out / "config.json").read_text())
     expected = dataclasses.asdict(train.TrainConfig())
     expected.update(
@@ -352,6 +352,7 @@ def test_linear_score_run_directory_is_consistent(
         lr=3.0,
         optimizer="subgradient",  # the linear score's default, written out
         weight_decay=0.0,
+        lam=0.1,  # RCAL's lambda for a linear score, written out
         steps=20,
         no_progress=True,
         expert_horizon=10,
