@@ -3,7 +3,8 @@
 One unit of figure 8 (no model: the sampled |J*Q|, CSI's regression head, LSPI and LSTD-mu on
 data, every path that episodic masking touches) of the first paper run
 (``docs/figures/paper-v1``), and one of the transfer figure (``docs/figures/transfer``: the
-corrected preset's lines and both transfer scores), are recomputed with ``run_unit`` and compared
+corrected preset's lines and both transfer scores), and one of the value head's transfer run
+(``docs/figures/transfer-value``), are recomputed with ``run_unit`` and compared
 field by field with their records (all but seconds).
 """
 
@@ -23,8 +24,12 @@ ROOT = Path(__file__).resolve().parents[2]
 @pytest.mark.integration
 @pytest.mark.parametrize(
     ("folder", "unit", "lines"),
-    [("paper-v1", (8, 3, 2), 9), ("transfer", (8, 2, 4), 11)],
-    ids=["paper-v1", "transfer"],
+    [
+        ("paper-v1", (8, 3, 2), 9),
+        ("transfer", (8, 2, 4), 11),
+        ("transfer-value", (7, 3, 1), 4),
+    ],
+    ids=["paper-v1", "transfer", "transfer-value"],
 )
 def test_a_committed_unit_recomputes_exactly(folder: str, unit: tuple, lines: int) -> None:
     import importlib.util
