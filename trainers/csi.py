@@ -214,6 +214,10 @@ class CSITrainer(Trainer):
         self.step1_metrics = step1.metrics
         return step1.score
 
+    def _step1_report(self) -> dict[str, float]:
+        """What this fit reports of step 1: its seconds (``step1_seconds``)."""
+        return {f"step1_{k}": v for k, v in self.step1_metrics.items() if k == "seconds"}
+
     def _make_head(self, n_actions: int) -> RegressionHead:
         if isinstance(self.head, RegressionHead):
             return self.head
@@ -252,7 +256,7 @@ class CSITrainer(Trainer):
             policy=greedy_policy_of_score(score, batch.n_states),
             reward=reward.detach(),
             policy_suffix="_policy",
-            metrics={f"step1_{k}": v for k, v in self.step1_metrics.items() if k == "seconds"},
+            metrics=self._step1_report(),
         )
 
     def _finish_continuous(self, score: nn.Module, batch: Batch) -> FitResult:
@@ -284,7 +288,7 @@ class CSITrainer(Trainer):
                 policy=None,
                 reward_model=model,
                 policy_suffix="_policy",
-                metrics={f"step1_{k}": v for k, v in self.step1_metrics.items() if k == "seconds"},
+                metrics=self._step1_report(),
             )
         if self.head != "mlp" or not isinstance(self.features, ObservationFeatures):
             raise ValueError(
@@ -302,7 +306,7 @@ class CSITrainer(Trainer):
             reward_model=RewardNetwork(head.net),
             policy_suffix="_policy",
             metrics={
-                **{f"step1_{k}": v for k, v in self.step1_metrics.items() if k == "seconds"},
+                **self._step1_report(),
                 "head_rmse": float((fitted - targets.to(torch.float64)).pow(2).mean().sqrt()),
             },
         )
