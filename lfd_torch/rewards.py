@@ -98,7 +98,23 @@ DQN_HYPERPARAMS["LunarLander-v3"] = dict(DQN_HYPERPARAMS["Acrobot-v1"])
 """Used for a task of this table; any other task gets CartPole's."""
 
 
-class RewardNetwork(nn.Module):
+class _ObservationQ(nn.Module):
+    """The part every reward module shares: an MLP over the raw observations (``net``), its
+    ``obs_dim`` and ``n_actions``, and :meth:`_q`, its float64 outputs ``[N, A]``."""
+
+    def __init__(self, net: MLPScore) -> None:
+        super().__init__()
+        if not isinstance(net.features, ObservationFeatures):
+            raise TypeError(f"{type(self).__name__} needs an MLP over ObservationFeatures")
+        self.net = net
+        self.obs_dim, self.n_actions = net.features.dim, net.n_actions
+
+    def _q(self, obs: Tensor) -> Tensor:
+        x = torch.as_tensor(obs).reshape(-1, self.obs_dim).to(torch.float64)
+        return self.net(x).to(torch.float64)
+
+
+class RewardNetwork(_ObservationQ):
     """``R(s, a) = net(s)[a]``: an MLP over the observation with one output per action.
 
     ``forward(obs, action_onehot)`` takes observations ``[N, obs_dim]`` and one-hot actions
@@ -107,11 +123,7 @@ class RewardNetwork(nn.Module):
     """
 
     def __init__(self, net: MLPScore) -> None:
-        super().__init__()
-        if not isinstance(net.features, ObservationFeatures):
-            raise TypeError("RewardNetwork needs an MLP over ObservationFeatures")
-        self.net = net
-        self.obs_dim, self.n_actions = net.features.dim, net.n_actions
+        super().__init__(net)
         self.hidden = _hidden(net)
 
     @classmethod
@@ -119,9 +131,7 @@ class RewardNetwork(nn.Module):
         return cls(MLPScore(ObservationFeatures(obs_dim), n_actions, hidden=tuple(hidden)))
 
     def table(self, obs: Tensor) -> Tensor:
-        return self.net(torch.as_tensor(obs).reshape(-1, self.obs_dim).to(torch.float64)).to(
-            torch.float64
-        )
+        return self._q(obs)
 
     def forward(self, obs: Tensor, action_onehot: Tensor) -> Tensor:
         return (self.table(obs) * action_onehot.to(torch.float64)).sum(-1)
@@ -178,7 +188,7 @@ def _net(payload: dict[str, Any]) -> MLPScore:
     return net
 
 
-class InverseBellmanReward(nn.Module):
+class InverseBellmanReward(_ObservationQ):
     """The inverse optimal Bellman image of a Q-network on transitions, with no regression:
     ``r(s, a, s') = Q(s, a) - gamma (1 - terminated) max_b Q(s', b)``.
 
@@ -191,17 +201,10 @@ class InverseBellmanReward(nn.Module):
     """
 
     def __init__(self, net: MLPScore, gamma: float) -> None:
-        super().__init__()
-        if not isinstance(net.features, ObservationFeatures):
-            raise TypeError("InverseBellmanReward needs an MLP over ObservationFeatures")
+        super().__init__(net)
         if not 0 <= gamma < 1:
             raise ValueError(f"gamma must be in [0, 1), got {gamma}")
-        self.net, self.gamma = net, float(gamma)
-        self.obs_dim, self.n_actions = net.features.dim, net.n_actions
-
-    def _q(self, obs: Tensor) -> Tensor:
-        x = torch.as_tensor(obs).reshape(-1, self.obs_dim).to(torch.float64)
-        return self.net(x).to(torch.float64)
+        self.gamma = float(gamma)
 
     def transition(
         self, obs: Tensor, actions: Tensor, next_obs: Tensor, terminated: Tensor
@@ -214,7 +217,7 @@ class InverseBellmanReward(nn.Module):
         _save(path, self.net, JSTAR_FORMAT, gamma=self.gamma)
 
 
-class StateValueReward(nn.Module):
+class StateValueReward(_ObservationQ):
     """A state reward from a Q-network: ``R(s) = max_b Q(s, b)``, the same for every action.
 
     CSI's ``value`` head on vector observations (:func:`lfd_torch.trainers.csi.value_reward`
@@ -223,17 +226,8 @@ class StateValueReward(nn.Module):
     :meth:`table` ``-> [N, A]`` as :class:`RewardNetwork`; saved as ``reward.pt`` the same way.
     """
 
-    def __init__(self, net: MLPScore) -> None:
-        super().__init__()
-        if not isinstance(net.features, ObservationFeatures):
-            raise TypeError("StateValueReward needs an MLP over ObservationFeatures")
-        self.net = net
-        self.obs_dim, self.n_actions = net.features.dim, net.n_actions
-
     def table(self, obs: Tensor) -> Tensor:
-        x = torch.as_tensor(obs).reshape(-1, self.obs_dim).to(torch.float64)
-        v = self.net(x).to(torch.float64).amax(-1, keepdim=True)
-        return v.expand(-1, self.n_actions)
+        return self._q(obs).amax(-1, keepdim=True).expand(-1, self.n_actions)
 
     def forward(self, obs: Tensor, action_onehot: Tensor) -> Tensor:
         return (self.table(obs) * action_onehot.to(torch.float64)).sum(-1)
