@@ -30,6 +30,7 @@ CSIHead = Literal["exact", "ridge", "tree", "mlp", "value"]
 ExpertMu = Literal["lstd", "monte-carlo"]
 RewardFeaturesName = Literal["state", "state-action"]
 Optimizer = Literal["subgradient", "adam"]
+Activation = Literal["relu", "tanh", "elu", "gelu", "silu"]
 ALGOS: tuple[str, ...] = get_args(Algo)
 TRAJECTORY_MATCHING = ("proj", "mwal", "mmp")
 
@@ -60,6 +61,9 @@ class TrainConfig:
         choices=get_args(ScoreName),
     )
     hidden: str = _f("64,64", "MLP hidden widths, comma separated")
+    activation: Activation = _f(
+        "relu", "MLP hidden-layer activation", choices=get_args(Activation)
+    )
     known_dynamics: bool = _f(True, "the learner sees the model (else only samples D_NE)")
     normalize_obs: bool = _f(
         False, "standardise vector observations with D_R's mean and std (continuous envs)"

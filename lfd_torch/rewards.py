@@ -127,8 +127,18 @@ class RewardNetwork(_ObservationQ):
         self.hidden = _hidden(net)
 
     @classmethod
-    def build(cls, obs_dim: int, n_actions: int, hidden: Sequence[int] = (64, 64)) -> RewardNetwork:
-        return cls(MLPScore(ObservationFeatures(obs_dim), n_actions, hidden=tuple(hidden)))
+    def build(
+        cls,
+        obs_dim: int,
+        n_actions: int,
+        hidden: Sequence[int] = (64, 64),
+        activation: str = "relu",
+    ) -> RewardNetwork:
+        return cls(
+            MLPScore(
+                ObservationFeatures(obs_dim), n_actions, hidden=tuple(hidden), activation=activation
+            )
+        )
 
     def table(self, obs: Tensor) -> Tensor:
         return self._q(obs)
@@ -162,6 +172,7 @@ def _save(path: str | os.PathLike[str], net: MLPScore, fmt: str, **extra: Any) -
         "obs_dim": net.features.dim,
         "n_actions": net.n_actions,
         "hidden": _hidden(net),
+        "activation": net.activation,
         **extra,
         "state_dict": dict(net.state_dict()),
     }
@@ -183,6 +194,8 @@ def _net(payload: dict[str, Any]) -> MLPScore:
         ObservationFeatures(payload["obs_dim"]),
         payload["n_actions"],
         hidden=tuple(payload["hidden"]),
+        # files written before the activation was a choice hold ReLU networks
+        activation=payload.get("activation", "relu"),
     )
     net.load_state_dict(payload["state_dict"])
     return net

@@ -91,6 +91,7 @@ class MLPScore(ScoreFunction):
             raise ValueError(f"hidden widths must be >= 1, got {list(hidden)}")
         self.features = features
         self.n_actions = int(n_actions)
+        self.activation = activation
         widths = [features.dim, *hidden, self.n_actions]
         layers: list[nn.Module] = []
         for i, (w_in, w_out) in enumerate(zip(widths[:-1], widths[1:], strict=True)):

@@ -410,7 +410,9 @@ def make_score(cfg: TrainConfig, features: StateFeatures, n_actions: int) -> Sco
     if cfg.score == "mlp":
         hidden = _hidden(cfg)
         generator = torch.Generator().manual_seed(cfg.seed)
-        return MLPScore(features, n_actions, hidden=hidden, generator=generator)
+        return MLPScore(
+            features, n_actions, hidden=hidden, activation=cfg.activation, generator=generator
+        )
     return LinearScore(features, n_actions)
 
 
@@ -540,6 +542,7 @@ def make_trainer(
     head_kwargs: dict[str, Any] = {}
     if head == "mlp" and problem.obs_dim is not None:
         head_kwargs["hidden"] = _hidden(cfg)
+        head_kwargs["activation"] = cfg.activation
     return T.CSITrainer(
         score_trainer=score_learner(cfg.csi_score),
         head=head,

@@ -280,3 +280,58 @@ def test_the_transition_reward_of_a_q_network_has_it_as_optimal_q_on_any_dynamic
     with torch.no_grad():
         r = model.transition(eye[:1], torch.tensor([1]), eye[1:2], torch.tensor([True]))
     assert float(r[0]) == pytest.approx(float(q[0, 1]), abs=1e-12)
+
+
+def test_the_activation_flag_reaches_the_q_network_the_head_and_reward_pt(
+    demos: Path, tmp_path: Path
+) -> None:
+    """``--activation tanh`` builds step 1's Q-network and the regression head with tanh; the
+    head's ``reward.pt`` says so and rebuilds it; the fit's error recomputed from the files
+    matches only with the activation the run used."""
+    from lfd_torch.features import ObservationFeatures
+    from lfd_torch.rewards import load_reward
+    from lfd_torch.scores import MLPScore
+
+    out = tmp_path / "r"
+    flags = [*FAST, "--algo", "csi", "--csi-head", "mlp", "--activation", "tanh"]
+    argv = ["--demos", str(demos), *flags, "--no-reoptimise", "--eval-episodes", "1"]
+    assert train.main([*argv, "--out", str(out)]) == 0
+    assert json.loads((out / "config.json").read_text())["activation"] == "tanh"
+    assert torch.load(out / "reward.pt", weights_only=True)["activation"] == "tanh"
+    model = load_reward(out / "reward.pt")
+    assert isinstance(model, RewardNetwork)
+    kinds = {type(m) for m in model.net.net}
+    assert nn.Tanh in kinds and nn.ReLU not in kinds
+    problem = train.make_problem(train.parse_config(["--demos", str(demos), *flags]))
+    batch = Batch(problem.expert, problem.transitions, 2, 0.9, None)
+    state = torch.load(out / "score.pt", weights_only=True)
+    metrics = json.loads((out / "metrics.json").read_text())
+    errors = {}
+    for activation in ("tanh", "relu"):
+        score = MLPScore(ObservationFeatures(4), 2, activation=activation)
+        score.load_state_dict(state)
+        states, actions, targets = csi_targets(score, batch, heuristic=True)
+        with torch.no_grad():
+            onehot = torch.nn.functional.one_hot(actions, 2)
+            errors[activation] = float((model(states, onehot) - targets).pow(2).mean().sqrt())
+    assert errors["tanh"] == pytest.approx(metrics["head_rmse"], rel=1e-5, abs=1e-6)
+    assert errors["relu"] != pytest.approx(metrics["head_rmse"], rel=1e-3)
+
+
+def test_a_reward_file_without_an_activation_reads_as_relu(tmp_path: Path) -> None:
+    """``reward.pt`` files written before the activation was recorded hold ReLU networks."""
+    from lfd_torch.rewards import load_reward
+
+    torch.manual_seed(0)
+    model = RewardNetwork.build(3, 2, hidden=(8,))
+    path = tmp_path / "reward.pt"
+    model.save(path)
+    payload = torch.load(path, weights_only=True)
+    del payload["activation"]
+    torch.save(payload, path)
+    again = load_reward(path)
+    assert isinstance(again, RewardNetwork) and nn.ReLU in {type(m) for m in again.net.net}
+    obs = torch.randn(5, 3)
+    onehot = torch.nn.functional.one_hot(torch.tensor([0, 1, 1, 0, 1]), 2)
+    with torch.no_grad():
+        torch.testing.assert_close(again(obs, onehot), model(obs, onehot), rtol=0, atol=0)

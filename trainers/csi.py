@@ -96,12 +96,17 @@ class MLPHead(RegressionHead):
         n_actions: int,
         *,
         hidden: Sequence[int] = (64, 64),
+        activation: str = "relu",
         steps: int = 500,
         lr: float = 1e-2,
         seed: int = 0,
     ) -> None:
         self.net = MLPScore(
-            features, n_actions, hidden=hidden, generator=torch.Generator().manual_seed(seed)
+            features,
+            n_actions,
+            hidden=hidden,
+            activation=activation,
+            generator=torch.Generator().manual_seed(seed),
         )
         self.steps, self.lr, self.seed = steps, lr, seed
 
