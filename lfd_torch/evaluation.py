@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lfd_torch.mdp import TabularMDP, fast_method, policy_evaluation, solve
+from lfd_torch.mdp import EvalMethod, TabularMDP, fast_method, policy_evaluation, solve
 from lfd_torch.setpolicy import greedy_policy
 
 __all__ = [
@@ -27,18 +27,26 @@ def expert_value(mdp: TabularMDP) -> Tensor:
     return solve(mdp).q.amax(-1)
 
 
-def normalized_error(mdp: TabularMDP, policy: Tensor, *, v_expert: Tensor | None = None) -> Tensor:
+def normalized_error(
+    mdp: TabularMDP,
+    policy: Tensor,
+    *,
+    v_expert: Tensor | None = None,
+    method: EvalMethod = "auto",
+) -> Tensor:
     """``T`` of ``policy`` (``[*batch, S, A]`` probabilities) on ``mdp`` with its reward R_E.
 
     Pass ``v_expert`` (from :func:`expert_value`) to skip re-solving the MDP when many policies
     are scored on the same Garnet. Returns ``[*batch]``; an unbatched MDP also scores a stack of
-    policies ``[K, S, A]`` at once.
+    policies ``[K, S, A]`` at once. ``method`` is :func:`~lfd_torch.mdp.policy_evaluation`'s
+    (``fast_method(mdp)``: the CSR evaluation above 256 states on CPU, whose ``V^pi`` agrees
+    with ``auto``'s to the evaluation tolerance 1e-11).
     """
     rows = policy.sum(-1)
     if not torch.isfinite(policy).all() or (policy < 0).any() or (rows - 1).abs().max() > 1e-6:
         raise ValueError("policy must be [.., S, A] finite probabilities whose rows sum to 1")
     v_e = expert_value(mdp) if v_expert is None else v_expert
-    v_a = policy_evaluation(mdp, policy.to(torch.float64))
+    v_a = policy_evaluation(mdp, policy.to(torch.float64), method=method)
     return (v_e - v_a).abs().mean(-1) / v_e.abs().mean(-1)
 
 
@@ -51,13 +59,18 @@ def greedy_policy_of_reward(mdp: TabularMDP, reward: Tensor) -> Tensor:
 
 
 def normalized_error_of_reward(
-    mdp: TabularMDP, reward: Tensor, *, v_expert: Tensor | None = None
+    mdp: TabularMDP,
+    reward: Tensor,
+    *,
+    v_expert: Tensor | None = None,
+    method: EvalMethod = "auto",
 ) -> Tensor:
     """``T`` of an IRL output: re-optimise ``reward`` exactly, then score its greedy policy.
 
     A trivial reward (all actions optimal) scores as the uniform random policy (SPEC section 6).
     """
-    return normalized_error(mdp, greedy_policy_of_reward(mdp, reward), v_expert=v_expert)
+    policy = greedy_policy_of_reward(mdp, reward)
+    return normalized_error(mdp, policy, v_expert=v_expert, method=method)
 
 
 def per_garnet_stats(t: np.ndarray | Tensor) -> tuple[float, float]:

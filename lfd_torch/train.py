@@ -56,7 +56,7 @@ from lfd_torch.features import (
     TabularFeatures,
 )
 from lfd_torch.logging import RunLogger
-from lfd_torch.mdp import TabularMDP
+from lfd_torch.mdp import EvalMethod, TabularMDP, fast_method
 from lfd_torch.scores import LinearScore, MLPScore, ScoreFunction
 
 CONSTRAINT_WEIGHTS = {"l1": 0.1, "state-only": 10.0, "l2": 1.0}
@@ -561,16 +561,21 @@ class Evaluator:
     def __init__(self, mdp: TabularMDP | None) -> None:
         self.mdp = mdp
         self.v_expert = None if mdp is None else expert_value(mdp)
+        # V^pi by the fastest exact evaluation (at d >= 3 on CPU the CSR sweeps, 3x faster than
+        # torch's; V^pi to the same 1e-11 tolerance: docs/benchmarks.md says how T moved)
+        self.method: EvalMethod = "auto" if mdp is None else fast_method(mdp)
 
     def policy(self, pi: torch.Tensor) -> dict[str, float]:
         if self.mdp is None:
             return {}
-        return {"T": float(normalized_error(self.mdp, pi.cpu(), v_expert=self.v_expert))}
+        t = normalized_error(self.mdp, pi.cpu(), v_expert=self.v_expert, method=self.method)
+        return {"T": float(t)}
 
     def reward(self, reward: torch.Tensor) -> float:
         assert self.mdp is not None
         r = reward.detach().cpu().to(torch.float64)
-        return float(normalized_error_of_reward(self.mdp, r, v_expert=self.v_expert))
+        t = normalized_error_of_reward(self.mdp, r, v_expert=self.v_expert, method=self.method)
+        return float(t)
 
     def output(self, result: Any) -> float:
         """``T`` of a fit's output on this model: an IRL reward re-optimised exactly here, else

@@ -8,7 +8,8 @@ this checkout's, on the workload of real sweep units.
 Step 1 runs the unit's Proj, MWAL and MMP fits (run_unit) and records every reward the exact
 solver solved (with its warm start), every policy whose mu it computed and every reward and
 policy the evaluator scored. Step 2 replays that workload both ways, with one thread, and checks
-that the answers agree: the same greedy policies, mu and T bit for bit. ``--end-to-end`` also
+that the answers agree: the same greedy policies and mu bit for bit, T to 1e-12 (the
+evaluator's CSR sweeps at d >= 3 round differently from torch's). ``--end-to-end`` also
 prints run_unit's seconds per algorithm (a second run in the process: the first pays imports).
 """
 
@@ -82,14 +83,19 @@ def _torch_mu(mdp: Any, pi: torch.Tensor, xi: torch.Tensor) -> torch.Tensor:
 
 
 def _reference_t_of_reward(ev: Any, r: torch.Tensor) -> torch.Tensor:
-    """T of a reward as before: the default (auto) solve, then the evaluation."""
+    """T of a reward as before: the default (auto) solve, then the default evaluation."""
     pi = greedy_policy(solve(ev.mdp, r).q)
     return normalized_error(ev.mdp, pi, v_expert=ev.v_expert)
 
 
-def replay(work: dict[str, list[Any]]) -> dict[str, tuple[float, float, bool]]:
-    """``{component: (reference seconds, fast seconds, same answers)}``."""
-    out: dict[str, tuple[float, float, bool]] = {}
+# T of a policy, evaluated by the CSR sweeps instead of torch's, agrees to rounding: this much
+T_AGREEMENT = 1e-12
+
+
+def replay(work: dict[str, list[Any]]) -> dict[str, tuple[float, float, bool, str]]:
+    """``{component: (reference seconds, fast seconds, agree, how)}``: the solves and the
+    feature expectations must agree bit for bit, the T values to ``T_AGREEMENT``."""
+    out: dict[str, tuple[float, float, bool, str]] = {}
     # solves: each solver's chain of warm starts, the default evaluation vs fast_method's
     ref_t = fast_t = 0.0
     same = True
@@ -100,7 +106,7 @@ def replay(work: dict[str, list[Any]]) -> dict[str, tuple[float, float, bool]]:
         t, fast = timed(functools.partial(solve, mdp, reward, init=init, method=method))
         fast_t += t
         same &= torch.equal(greedy_policy(ref.q), greedy_policy(fast.q))
-    out["solve"] = (ref_t, fast_t, same)
+    out["solve"] = (ref_t, fast_t, same, f"same greedy policies: {same}")
     # feature expectations: the torch loop (and the dense kernel each ExactSolver built) vs CSR
     ref_t = fast_t = 0.0
     same = True
@@ -117,25 +123,34 @@ def replay(work: dict[str, list[Any]]) -> dict[str, tuple[float, float, bool]]:
         t, fast = timed(functools.partial(exact_mean_feature_values, mdp, pi, xi))
         fast_t += t
         same &= torch.equal(ref, fast)
-    out["mu"] = (ref_t, fast_t, same)
-    # T of a reward: default solve + evaluation vs normalized_error_of_reward
-    ref_t = fast_t = 0.0
-    same = True
+    out["mu"] = (ref_t, fast_t, same, f"same mu bit for bit: {same}")
+    # T of a reward: default solve + evaluation vs the Evaluator's (fast solve, its method)
+    ref_t = fast_t = gap = 0.0
     for ev, reward in work["eval_reward"]:
         r = reward.detach().cpu().to(torch.float64)
         t, ref = timed(functools.partial(_reference_t_of_reward, ev, r))
         ref_t += t
         t, fast = timed(
-            functools.partial(normalized_error_of_reward, ev.mdp, r, v_expert=ev.v_expert)
+            functools.partial(
+                normalized_error_of_reward, ev.mdp, r, v_expert=ev.v_expert, method=ev.method
+            )
         )
         fast_t += t
-        same &= torch.equal(ref, fast)
-    out["eval_reward"] = (ref_t, fast_t, same)
-    # T of a policy: unchanged (its evaluation is the records' bit-exact torch loop)
-    t, _ = timed(
-        lambda: [normalized_error(e.mdp, pi, v_expert=e.v_expert) for e, pi in work["eval_policy"]]
-    )
-    out["eval_policy"] = (t, t, True)
+        gap = max(gap, float((ref - fast).abs()))
+    out["eval_reward"] = (ref_t, fast_t, gap <= T_AGREEMENT, f"max |dT| {gap:.1e}")
+    # T of a policy: torch's sweeps (auto) vs the Evaluator's method
+    ref_t = fast_t = gap = 0.0
+    for ev, pi in work["eval_policy"]:
+        t, ref = timed(functools.partial(normalized_error, ev.mdp, pi, v_expert=ev.v_expert))
+        ref_t += t
+        t, fast = timed(
+            functools.partial(
+                normalized_error, ev.mdp, pi, v_expert=ev.v_expert, method=ev.method
+            )
+        )
+        fast_t += t
+        gap = max(gap, float((ref - fast).abs()))
+    out["eval_policy"] = (ref_t, fast_t, gap <= T_AGREEMENT, f"max |dT| {gap:.1e}")
     return out
 
 
@@ -154,11 +169,11 @@ def main() -> int:
         counts = {k: len(v) for k, v in work.items()}
         print(f"unit {text}: {counts}")
         total_ref = total_fast = 0.0
-        for name, (ref_t, fast_t, same) in replay(work).items():
+        for name, (ref_t, fast_t, same, how) in replay(work).items():
             total_ref, total_fast = total_ref + ref_t, total_fast + fast_t
             print(
                 f"  {name:12s} reference {ref_t:7.2f} s   fast {fast_t:7.2f} s   "
-                f"x{ref_t / max(fast_t, 1e-12):4.1f}   same answers: {same}"
+                f"x{ref_t / max(fast_t, 1e-12):4.1f}   {how}"
             )
             status |= 0 if same else 1
         print(f"  {'total':12s} reference {total_ref:7.2f} s   fast {total_fast:7.2f} s")

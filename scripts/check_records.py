@@ -43,13 +43,19 @@ def main() -> int:
     args = parser.parse_args()
     meta = json.loads((args.out / SWEEP_FILE).read_text())
     sweep = _sweep(meta)
-    stored = load_records(args.out / RESULTS)
+    path = args.out / RESULTS
+    if not path.exists() and path.with_name(RESULTS + ".gz").exists():
+        path = path.with_name(RESULTS + ".gz")  # a committed folder keeps its records gzipped
+    if not path.exists():
+        print(f"{path}: no records there (nor {path.name}.gz)", file=sys.stderr)
+        return 2
+    stored = load_records(path)
     status = 0
     for text in args.unit:
         fig, p, q = (int(x) for x in text.split(","))
         old = [r for r in stored if (r["figure"], r["garnet"], r["dataset"]) == (fig, p, q)]
         if not old:
-            print(f"unit {fig},{p},{q}: not in {args.out / RESULTS}", file=sys.stderr)
+            print(f"unit {fig},{p},{q}: not in {path}", file=sys.stderr)
             return 2
         new = run_unit(sweep, Unit(fig, p, q), meta["hash"])
         by_key = {(r["algo"], r["H_E"]): r for r in new}

@@ -81,3 +81,31 @@ def test_per_garnet_stats_by_hand() -> None:
     assert E.per_garnet_stats(np.array([[0.5], [1.5]])) == (1.0, 0.0)
     with pytest.raises(ValueError, match="n_garnets, n_datasets"):
         E.per_garnet_stats(np.array([1.0, 2.0]))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_the_evaluators_fast_t_above_the_dense_limit_matches_a_dense_solve(seed: int) -> None:
+    """Above 256 states the Evaluator evaluates V^pi by the CSR sweeps: its T of a policy and
+    of a reward agrees with torch's sweeps (``auto``) to rounding and with a dense numpy
+    solve to the evaluation tolerance."""
+    from lfd_torch.train import Evaluator
+
+    rng = np.random.default_rng(seed)
+    mdp = random_mdp(rng, n_states=300, n_actions=4, branching=3)
+    evaluator = Evaluator(mdp)
+    assert evaluator.method == "csr" and M.resolve_method(mdp) == "richardson"
+    pi = torch.as_tensor(rng.dirichlet(np.ones(4), size=300))
+    p, r, gamma = mdp.dense_transitions().numpy(), mdp.reward.numpy(), float(mdp.gamma)
+    q = r.copy()
+    for _ in range(3000):  # V* by dense value iteration, independent of lfd_torch's solvers
+        q = r + gamma * p @ q.max(1)
+    v_e = q.max(1)
+    v_pi = np.linalg.solve(
+        np.eye(300) - gamma * np.einsum("sa,sat->st", pi.numpy(), p), (pi.numpy() * r).sum(1)
+    )
+    expected = np.abs(v_e - v_pi).mean() / np.abs(v_e).mean()
+    got = evaluator.policy(pi)["T"]
+    assert got == pytest.approx(expected, rel=1e-9)
+    assert abs(got - float(E.normalized_error(mdp, pi))) <= 1e-14
+    reward = torch.as_tensor(rng.standard_normal((300, 4)))
+    assert abs(evaluator.reward(reward) - float(E.normalized_error_of_reward(mdp, reward))) <= 1e-14
