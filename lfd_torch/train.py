@@ -540,7 +540,7 @@ def make_trainer(
         raise UsageError("--csi-head exact needs the model: use --known-dynamics on a model env")
     head_input = _tree_input(problem) if head == "tree" else make_features(cfg, problem)
     head_kwargs: dict[str, Any] = {}
-    if head == "mlp" and problem.obs_dim is not None:
+    if head == "mlp":
         head_kwargs["hidden"] = _hidden(cfg)
         head_kwargs["activation"] = cfg.activation
     return T.CSITrainer(
@@ -561,8 +561,9 @@ class Evaluator:
     def __init__(self, mdp: TabularMDP | None) -> None:
         self.mdp = mdp
         self.v_expert = None if mdp is None else expert_value(mdp)
-        # V^pi by the fastest exact evaluation (at d >= 3 on CPU the CSR sweeps, 3x faster than
-        # torch's; V^pi to the same 1e-11 tolerance: docs/benchmarks.md says how T moved)
+        # V^pi by the fastest exact evaluation (fast_method: on CPU above 256 states with gamma
+        # <= 0.95, the CSR sweeps; V^pi to the same 1e-11 tolerance as torch's sweeps;
+        # docs/benchmarks.md has the speed-up and how T moved)
         self.method: EvalMethod = "auto" if mdp is None else fast_method(mdp)
 
     def policy(self, pi: torch.Tensor) -> dict[str, float]:

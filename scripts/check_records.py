@@ -1,10 +1,13 @@
 """Recompute sweep units with this checkout's code and compare them with the stored records.
 
 Same seed, same numbers: a unit (figure, Garnet, data set) recomputed from ``OUT/sweep.json``
-must give every field of its records in ``OUT/results.jsonl`` exactly, except ``seconds``. Use it
-on a few units before resuming a long sweep with newer code, or to check someone's results.
+must give every field of its records in ``OUT/results.jsonl`` (or ``results.jsonl.gz``) exactly,
+except ``seconds``; ``--tol X`` accepts numbers within ``X`` of the stored ones (code that rounds
+differently, e.g. the CSR evaluation of T at d = 3, moves figure 6's T by about 1e-16). Use it on
+a few units before resuming a long sweep with newer code, or to check someone's results.
 
     python scripts/check_records.py runs/bridging-paper --unit 7,3,4 --unit 9,0,0
+    python scripts/check_records.py docs/figures/paper-v1 --unit 6,0,0 --tol 1e-12
 
 Exit code 0 when every unit matches, 1 when one differs (the differences are printed), 2 when a
 unit is not in the records.
@@ -34,13 +37,31 @@ def _sweep(meta: dict) -> Sweep:
     return sweep
 
 
+def _same(stored: object, now: object, tol: float) -> bool:
+    """Equal, or (with ``tol``) two floats within ``tol`` of each other."""
+    if stored == now:
+        return True
+    numbers = (float, int)
+    if tol > 0 and isinstance(stored, numbers) and isinstance(now, numbers):
+        return abs(float(stored) - float(now)) <= tol
+    return False
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path, help="a sweep's output directory")
     parser.add_argument(
         "--unit", action="append", required=True, help="FIGURE,GARNET,DATASET (repeatable)"
     )
+    parser.add_argument(
+        "--tol",
+        type=float,
+        default=0.0,
+        help="accept numbers within this of the stored ones (default 0: exactly)",
+    )
     args = parser.parse_args()
+    if not args.tol >= 0:
+        parser.error(f"--tol {args.tol}: must be >= 0")
     meta = json.loads((args.out / SWEEP_FILE).read_text())
     sweep = _sweep(meta)
     path = args.out / RESULTS
@@ -65,7 +86,7 @@ def main() -> int:
             diffs += [
                 f"{r['algo']} H_E={r['H_E']} {k}: stored {r[k]!r}, now {mine.get(k)!r}"
                 for k in r
-                if k != "seconds" and r[k] != mine.get(k)
+                if k != "seconds" and not _same(r[k], mine.get(k), args.tol)
             ]
         if len(new) != len(old):
             diffs.append(f"{len(old)} stored records, {len(new)} now")

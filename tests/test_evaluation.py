@@ -84,12 +84,22 @@ def test_per_garnet_stats_by_hand() -> None:
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_the_evaluators_fast_t_above_the_dense_limit_matches_a_dense_solve(seed: int) -> None:
+def test_the_evaluators_fast_t_above_the_dense_limit_matches_a_dense_solve(
+    seed: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Above 256 states the Evaluator evaluates V^pi by the CSR sweeps: its T of a policy and
     of a reward agrees with torch's sweeps (``auto``) to rounding and with a dense numpy
     solve to the evaluation tolerance."""
     from lfd_torch.train import Evaluator
 
+    calls = []
+    csr = M._csr_richardson
+
+    def counted(*args, **kwargs):  # the CSR sweeps, counted
+        calls.append(1)
+        return csr(*args, **kwargs)
+
+    monkeypatch.setattr(M, "_csr_richardson", counted)
     rng = np.random.default_rng(seed)
     mdp = random_mdp(rng, n_states=300, n_actions=4, branching=3)
     evaluator = Evaluator(mdp)
@@ -105,7 +115,16 @@ def test_the_evaluators_fast_t_above_the_dense_limit_matches_a_dense_solve(seed:
     )
     expected = np.abs(v_e - v_pi).mean() / np.abs(v_e).mean()
     got = evaluator.policy(pi)["T"]
+    assert len(calls) == 1  # the evaluator's V^pi came from the CSR sweeps
     assert got == pytest.approx(expected, rel=1e-9)
     assert abs(got - float(E.normalized_error(mdp, pi))) <= 1e-14
+    assert len(calls) == 1  # auto: torch's sweeps
     reward = torch.as_tensor(rng.standard_normal((300, 4)))
-    assert abs(evaluator.reward(reward) - float(E.normalized_error_of_reward(mdp, reward))) <= 1e-14
+    start = len(calls)
+    t_reward = evaluator.reward(reward)
+    fast_calls = len(calls) - start
+    start = len(calls)
+    assert abs(t_reward - float(E.normalized_error_of_reward(mdp, reward))) <= 1e-14
+    # both solve the reward by policy iteration over the CSR sweeps; the evaluator evaluates
+    # the greedy policy by them too, auto by torch's
+    assert fast_calls == len(calls) - start + 1

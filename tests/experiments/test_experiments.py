@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import json
 import os
 import signal
@@ -256,6 +257,17 @@ def test_check_records_script_recomputes_units(tmp_path: Path) -> None:
     target = next(r for r in rows if (r["garnet"], r["dataset"]) == (1, 0))
     target["T"] += 1e-9
     (tmp_path / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    bad = subprocess.run([*script, "--unit", "7,1,0"], cwd=root, capture_output=True, text=True)
+    assert bad.returncode == 1 and "1 differences" in bad.stdout
+    # --tol accepts the 1e-9 change and no larger one; a gzipped folder is read as well
+    near = [*script, "--unit", "7,1,0", "--tol"]
+    ok = subprocess.run([*near, "2e-9"], cwd=root, capture_output=True, text=True)
+    assert ok.returncode == 0 and "the same" in ok.stdout, ok.stderr
+    bad = subprocess.run([*near, "5e-10"], cwd=root, capture_output=True, text=True)
+    assert bad.returncode == 1 and "1 differences" in bad.stdout
+    raw = (tmp_path / "results.jsonl").read_bytes()
+    (tmp_path / "results.jsonl.gz").write_bytes(gzip.compress(raw))
+    (tmp_path / "results.jsonl").unlink()
     bad = subprocess.run([*script, "--unit", "7,1,0"], cwd=root, capture_output=True, text=True)
     assert bad.returncode == 1 and "1 differences" in bad.stdout
     gone = subprocess.run([*script, "--unit", "7,9,0"], cwd=root, capture_output=True, text=True)
