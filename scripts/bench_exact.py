@@ -92,6 +92,20 @@ def _reference_t_of_reward(ev: Any, r: torch.Tensor) -> torch.Tensor:
 T_AGREEMENT = 1e-12
 
 
+def _compare_t(
+    items: list[Any], reference: Callable[..., Any], fast: Callable[..., Any]
+) -> tuple[float, float, bool, str]:
+    """Both ways' seconds over ``items`` (argument tuples), and their largest gap in T."""
+    ref_t = fast_t = gap = 0.0
+    for item in items:
+        t, ref = timed(functools.partial(reference, *item))
+        ref_t += t
+        t, got = timed(functools.partial(fast, *item))
+        fast_t += t
+        gap = max(gap, float((ref - got).abs()))
+    return ref_t, fast_t, gap <= T_AGREEMENT, f"max |dT| {gap:.1e}"
+
+
 def replay(work: dict[str, list[Any]]) -> dict[str, tuple[float, float, bool, str]]:
     """``{component: (reference seconds, fast seconds, agree, how)}``: the solves and the
     feature expectations must agree bit for bit, the T values to ``T_AGREEMENT``."""
@@ -125,32 +139,18 @@ def replay(work: dict[str, list[Any]]) -> dict[str, tuple[float, float, bool, st
         same &= torch.equal(ref, fast)
     out["mu"] = (ref_t, fast_t, same, f"same mu bit for bit: {same}")
     # T of a reward: default solve + evaluation vs the Evaluator's (fast solve, its method)
-    ref_t = fast_t = gap = 0.0
-    for ev, reward in work["eval_reward"]:
-        r = reward.detach().cpu().to(torch.float64)
-        t, ref = timed(functools.partial(_reference_t_of_reward, ev, r))
-        ref_t += t
-        t, fast = timed(
-            functools.partial(
-                normalized_error_of_reward, ev.mdp, r, v_expert=ev.v_expert, method=ev.method
-            )
-        )
-        fast_t += t
-        gap = max(gap, float((ref - fast).abs()))
-    out["eval_reward"] = (ref_t, fast_t, gap <= T_AGREEMENT, f"max |dT| {gap:.1e}")
+    rewards = [(ev, r.detach().cpu().to(torch.float64)) for ev, r in work["eval_reward"]]
+    out["eval_reward"] = _compare_t(
+        rewards,
+        _reference_t_of_reward,
+        lambda ev, r: normalized_error_of_reward(ev.mdp, r, v_expert=ev.v_expert, method=ev.method),
+    )
     # T of a policy: torch's sweeps (auto) vs the Evaluator's method
-    ref_t = fast_t = gap = 0.0
-    for ev, pi in work["eval_policy"]:
-        t, ref = timed(functools.partial(normalized_error, ev.mdp, pi, v_expert=ev.v_expert))
-        ref_t += t
-        t, fast = timed(
-            functools.partial(
-                normalized_error, ev.mdp, pi, v_expert=ev.v_expert, method=ev.method
-            )
-        )
-        fast_t += t
-        gap = max(gap, float((ref - fast).abs()))
-    out["eval_policy"] = (ref_t, fast_t, gap <= T_AGREEMENT, f"max |dT| {gap:.1e}")
+    out["eval_policy"] = _compare_t(
+        work["eval_policy"],
+        lambda ev, pi: normalized_error(ev.mdp, pi, v_expert=ev.v_expert),
+        lambda ev, pi: normalized_error(ev.mdp, pi, v_expert=ev.v_expert, method=ev.method),
+    )
     return out
 
 
