@@ -20,7 +20,7 @@ import json
 import sys
 from pathlib import Path
 
-from lfd_torch.experiments.aggregate import load_records
+from lfd_torch.experiments.aggregate import load_records, records_file
 from lfd_torch.experiments.figures import Sweep
 from lfd_torch.experiments.runner import RESULTS, SWEEP_FILE, Unit, run_unit
 
@@ -64,9 +64,7 @@ def main() -> int:
         parser.error(f"--tol {args.tol}: must be >= 0")
     meta = json.loads((args.out / SWEEP_FILE).read_text())
     sweep = _sweep(meta)
-    path = args.out / RESULTS
-    if not path.exists() and path.with_name(RESULTS + ".gz").exists():
-        path = path.with_name(RESULTS + ".gz")  # a committed folder keeps its records gzipped
+    path = records_file(args.out, RESULTS)
     if not path.exists():
         print(f"{path}: no records there (nor {path.name}.gz)", file=sys.stderr)
         return 2

@@ -15,7 +15,13 @@ import argparse
 from collections import defaultdict
 from pathlib import Path
 
-from lfd_torch.experiments.aggregate import check_claims, coverage, load_records, summarize
+from lfd_torch.experiments.aggregate import (
+    check_claims,
+    coverage,
+    load_records,
+    records_file,
+    summarize,
+)
 from lfd_torch.experiments.figures import ALGORITHMS, FIGURES
 
 
@@ -40,10 +46,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path, help="a sweep's output directory")
     args = parser.parse_args()
-    path = args.out / "results.jsonl"
-    if not path.exists() and path.with_suffix(".jsonl.gz").exists():
-        path = path.with_suffix(".jsonl.gz")
-    rows = summarize(load_records(path))
+    rows = summarize(load_records(records_file(args.out)))
     print("Coverage:")
     for f, (p, q, n) in coverage(rows).items():
         print(f"- fig {f}: {p} Garnets x {q} data sets, {n} learner runs")

@@ -42,6 +42,7 @@ __all__ = [
     "UNCHANGED_TOL",
     "IRL_ALL",
     "load_records",
+    "records_file",
     "summarize",
     "write_summary_csv",
     "plot_figure",
@@ -93,6 +94,14 @@ _MARKERS = ("o", "s", "^", "v", "D", "P", "X", "*", "h", "<", ">")
 
 
 # ----------------------------------------------------------------------------------------- input
+
+
+def records_file(folder: PathLike, name: str = "results.jsonl") -> Path:
+    """A sweep folder's records: ``name`` where it exists, else its gzipped ``name.gz`` (a
+    committed folder keeps them gzipped) where that exists, else ``name`` (to report missing)."""
+    path = Path(folder) / name
+    gz = path.with_name(name + ".gz")
+    return gz if not path.exists() and gz.exists() else path
 
 
 def load_records(path: PathLike) -> list[dict[str, Any]]:
