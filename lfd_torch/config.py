@@ -128,6 +128,11 @@ class TrainConfig:
     patience: int | None = _f(None, "early stopping after this many steps without progress")
     seed: int = _f(0, "seed of the data sets and of training")
     device: str = _f("cpu", "torch device (cpu, cuda, cuda:1, ...)")
+    threads: int = _f(
+        1,
+        "torch's CPU threads for the run (0: torch's default, one a core). One is the fastest "
+        "measured for these problem sizes, and several slow down badly on a busy machine",
+    )
     out: str | None = _f(None, "run directory (default runs/{env}__{algo}__{seed}__{time})")
     force: bool = _f(False, "replace --out if it exists (once the new run is complete)")
     logdir: str | None = _f(None, "TensorBoard directory (default: the run directory)")

@@ -916,6 +916,8 @@ def check_config(cfg: TrainConfig) -> None:
         raise UsageError(f"--lam {cfg.lam}: must be >= 0")
     if cfg.lr is not None and cfg.lr <= 0:
         raise UsageError(f"--lr {cfg.lr}: must be > 0")
+    if cfg.threads < 0:
+        raise UsageError(f"--threads {cfg.threads}: must be >= 0 (0: torch's default)")
     if cfg.patience is not None and cfg.patience < 1:
         raise UsageError(f"--patience {cfg.patience}: must be >= 1 (leave it out: no early stop)")
     if not (np.isfinite(cfg.memory_budget) and cfg.memory_budget > 0):
@@ -1023,8 +1025,19 @@ def check_config(cfg: TrainConfig) -> None:
 
 
 def run(cfg: TrainConfig) -> dict[str, Any]:
-    """Train, evaluate and write the run directory; returns the metrics."""
+    """Train, evaluate and write the run directory; returns the metrics. The run uses
+    ``cfg.threads`` torch threads; the caller's setting is restored afterwards."""
     check_config(cfg)
+    threads = torch.get_num_threads()
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    try:
+        return _run(cfg)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(cfg: TrainConfig) -> dict[str, Any]:
     out = Path(cfg.out or default_out(cfg))
     if out.exists() and not (cfg.force and out.is_dir()):
         raise UsageError(f"--out {out}: already exists; choose another directory or pass --force")

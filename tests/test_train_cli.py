@@ -418,6 +418,11 @@ _FL = ["--env", "FrozenLake-v1", "--env-kwargs", '{"is_slippery": false}']
             id="hidden-zero",
         ),
         pytest.param(
+            ["--threads", "-1"],
+            r"^error: --threads -1: must be >= 0 \(0: torch's default\)",
+            id="threads-negative",
+        ),
+        pytest.param(
             ["--env", "FrozenLake-v1"],
             r"^error: --env FrozenLake-v1 needs --demos",
             id="env-no-demos",
@@ -465,6 +470,31 @@ def test_bad_flags_exit_2_in_one_line_and_write_nothing(
     assert "Traceback" not in err and stdout == ""
     assert not (tmp_path / "r").exists()
     assert not list(tmp_path.glob(".r.*")), "the temporary directory must be gone"
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_a_run_uses_its_threads_and_gives_the_callers_back(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, threads: int
+) -> None:
+    seen: list[int] = []
+    fit = train.fit_problem
+
+    def spy(*args: object, **kwargs: object) -> object:
+        seen.append(torch.get_num_threads())
+        return fit(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(train, "fit_problem", spy)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        cfg = train.parse_config(["--out", str(tmp_path / "r"), "--threads", str(threads), *FAST])
+        train.run(cfg)
+        assert seen == [threads]
+        assert torch.get_num_threads() == 2
+        saved = json.loads((tmp_path / "r" / "config.json").read_text())
+        assert saved["threads"] == threads
+    finally:
+        torch.set_num_threads(before)
 
 
 def test_config_json_names_the_defaults_a_csi_run_chose(
