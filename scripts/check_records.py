@@ -62,6 +62,21 @@ def main() -> int:
     args = parser.parse_args()
     if not args.tol >= 0:
         parser.error(f"--tol {args.tol}: must be >= 0")
+    units = []
+    for text in args.unit:
+        try:
+            fig, p, q = (int(x) for x in text.split(","))
+        except ValueError:
+            print(f"--unit {text!r}: expected FIGURE,GARNET,DATASET, e.g. 7,3,4", file=sys.stderr)
+            return 2
+        units.append((fig, p, q))
+    if not (args.out / SWEEP_FILE).is_file():
+        print(
+            f"{args.out / SWEEP_FILE}: no such file; give a sweep's output directory (the --out "
+            "of python -m lfd_torch.experiments)",
+            file=sys.stderr,
+        )
+        return 2
     meta = json.loads((args.out / SWEEP_FILE).read_text())
     sweep = _sweep(meta)
     path = records_file(args.out, RESULTS)
@@ -70,8 +85,7 @@ def main() -> int:
         return 2
     stored = load_records(path)
     status = 0
-    for text in args.unit:
-        fig, p, q = (int(x) for x in text.split(","))
+    for fig, p, q in units:
         old = [r for r in stored if (r["figure"], r["garnet"], r["dataset"]) == (fig, p, q)]
         if not old:
             print(f"unit {fig},{p},{q}: not in {path}", file=sys.stderr)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import json
 import os
@@ -272,6 +273,29 @@ def test_check_records_script_recomputes_units(tmp_path: Path) -> None:
     assert bad.returncode == 1 and "1 differences" in bad.stdout
     gone = subprocess.run([*script, "--unit", "7,9,0"], cwd=root, capture_output=True, text=True)
     assert gone.returncode == 2
+
+
+@pytest.mark.parametrize(
+    ("make_sweep", "unit", "message"),
+    [
+        (False, "7,1,0", "sweep.json: no such file; give a sweep's output directory"),
+        (True, "7,1", "--unit '7,1': expected FIGURE,GARNET,DATASET"),
+    ],
+)
+def test_check_records_refuses_bad_input_in_one_line(
+    tmp_path: Path, make_sweep: bool, unit: str, message: str
+) -> None:
+    """A folder that is not a sweep's, or a malformed --unit: exit 2, one line, no traceback."""
+    if make_sweep:
+        (tmp_path / "sweep.json").write_text(
+            json.dumps({"sweep": dataclasses.asdict(TINY), "hash": TINY.config_hash()})
+        )
+    root = Path(__file__).resolve().parents[2]
+    script = [sys.executable, "scripts/check_records.py", str(tmp_path), "--unit", unit]
+    res = subprocess.run(script, cwd=root, capture_output=True, text=True)
+    assert res.returncode == 2, res.stderr
+    assert message in res.stderr and "Traceback" not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
 
 
 def test_report_only_counts_the_records_it_reports(tmp_path: Path, capsys) -> None:
