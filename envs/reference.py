@@ -9,7 +9,7 @@ own evaluation seeds.
 
 from __future__ import annotations
 
-__all__ = ["EXPERT_RETURNS", "expert_return"]
+__all__ = ["EXPERT_RETURNS", "MLP_TASK_DEFAULTS", "expert_return"]
 
 EXPERT_RETURNS: dict[str, float] = {
     "CartPole-v1": 500.0,
@@ -23,3 +23,15 @@ EXPERT_RETURNS: dict[str, float] = {
 def expert_return(env_id: str) -> float | None:
     """The expert's mean return on ``env_id``, or None for a task without a reference."""
     return EXPERT_RETURNS.get(env_id)
+
+
+MLP_TASK_DEFAULTS: dict[str, dict[str, object]] = {
+    "LunarLander-v3": {"activation": "tanh", "normalize_obs": True},
+}
+"""Task id -> the settings an ``--score mlp`` run of ``python -m lfd_torch.train`` takes when
+their flags are left out (``activation``, ``normalize_obs``; an explicit flag wins, and
+``config.json`` records what the run used). Chosen on the control benchmark and confirmed on
+held-out seeds (docs/control.md): on LunarLander-v3, from one expert episode, RCAL-MLP with tanh
+and standardised observations scored 0.912 (seeds 0-4) and 0.928 (seeds 5-9), against 0.543
+with ReLU on raw observations and 0.517 and 0.438 for behaviour cloning. A task not listed
+takes ReLU on raw observations."""

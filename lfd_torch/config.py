@@ -61,12 +61,17 @@ class TrainConfig:
         choices=get_args(ScoreName),
     )
     hidden: str = _f("64,64", "MLP hidden widths, comma separated")
-    activation: Activation = _f(
-        "relu", "MLP hidden-layer activation", choices=get_args(Activation)
+    activation: Activation | None = _f(
+        None,
+        "MLP hidden-layer activation (default: the task's setting for --score mlp, "
+        "lfd_torch.envs.reference.MLP_TASK_DEFAULTS; else relu)",
+        choices=get_args(Activation),
     )
     known_dynamics: bool = _f(True, "the learner sees the model (else only samples D_NE)")
-    normalize_obs: bool = _f(
-        False, "standardise vector observations with D_R's mean and std (continuous envs)"
+    normalize_obs: bool | None = _f(
+        None,
+        "standardise vector observations with D_R's mean and std (default: the task's setting "
+        "for --score mlp, lfd_torch.envs.reference.MLP_TASK_DEFAULTS; else off)",
     )
     expert_trajectories: int = _f(5, "L_E: expert trajectories")
     expert_horizon: int = _f(50, "H_E: transitions per expert trajectory")

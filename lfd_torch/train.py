@@ -25,7 +25,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast, get_args
 
 # the command line: no torch there, so that `--help` and a bad flag are answered before the
 # heavy imports below (this module's imports after this block are E402 by design)
@@ -33,6 +33,7 @@ from lfd_torch.config import ALGOS as ALGOS  # re-exported: the CLI's names live
 from lfd_torch.config import (
     GARNET_ENV,
     TRAJECTORY_MATCHING,
+    Activation,
     CSIHead,
     TrainConfig,
     UsageError,
@@ -392,7 +393,7 @@ def make_transfer_env(cfg: TrainConfig) -> Any:
 def make_features(cfg: TrainConfig, problem: Problem) -> StateFeatures:
     """The run's basis: one-hot, RBF or raw coordinates over states; raw observations otherwise."""
     if problem.obs_dim is not None:
-        if cfg.normalize_obs:
+        if normalizes_obs(cfg):
             d_r = problem.transitions
             return ObservationFeatures.standardized(torch.cat([d_r.states, d_r.next_states]))
         return ObservationFeatures(problem.obs_dim)
@@ -406,12 +407,37 @@ def make_features(cfg: TrainConfig, problem: Problem) -> StateFeatures:
     )
 
 
+def task_defaults(cfg: TrainConfig) -> dict[str, Any]:
+    """The settings chosen for the task of an ``--score mlp`` run
+    (:data:`lfd_torch.envs.reference.MLP_TASK_DEFAULTS`); none for another score or task."""
+    from lfd_torch.envs.reference import MLP_TASK_DEFAULTS
+
+    return dict(MLP_TASK_DEFAULTS.get(cfg.env, {})) if cfg.score == "mlp" else {}
+
+
+def mlp_activation(cfg: TrainConfig) -> Activation:
+    """``--activation``, else the task's, else relu."""
+    if cfg.activation is not None:
+        return cfg.activation
+    chosen = task_defaults(cfg).get("activation", "relu")
+    if chosen not in get_args(Activation):
+        raise ValueError(f"MLP_TASK_DEFAULTS[{cfg.env!r}]: unknown activation {chosen!r}")
+    return cast(Activation, chosen)
+
+
+def normalizes_obs(cfg: TrainConfig) -> bool:
+    """``--[no-]normalize-obs``, else the task's, else off."""
+    if cfg.normalize_obs is not None:
+        return cfg.normalize_obs
+    return bool(task_defaults(cfg).get("normalize_obs", False))
+
+
 def make_score(cfg: TrainConfig, features: StateFeatures, n_actions: int) -> ScoreFunction:
     if cfg.score == "mlp":
         hidden = _hidden(cfg)
         generator = torch.Generator().manual_seed(cfg.seed)
         return MLPScore(
-            features, n_actions, hidden=hidden, activation=cfg.activation, generator=generator
+            features, n_actions, hidden=hidden, activation=mlp_activation(cfg), generator=generator
         )
     return LinearScore(features, n_actions)
 
@@ -542,7 +568,7 @@ def make_trainer(
     head_kwargs: dict[str, Any] = {}
     if head == "mlp":
         head_kwargs["hidden"] = _hidden(cfg)
-        head_kwargs["activation"] = cfg.activation
+        head_kwargs["activation"] = mlp_activation(cfg)
     return T.CSITrainer(
         score_trainer=score_learner(cfg.csi_score),
         head=head,
@@ -839,7 +865,8 @@ def eval_seed(cfg: TrainConfig) -> int:
 
 def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
     """``cfg`` with the defaults the run chose written out (``config.json``): the run directory,
-    the optimiser, its steps and ``lr``, RCAL's lambda, the evaluation seed and, for CSI, the head
+    the optimiser, its steps and ``lr``, RCAL's lambda, the evaluation seed, the activation and
+    the observation scaling (the task's, :func:`task_defaults`) and, for CSI, the head
     (``logdir`` None stays None: the run directory, wherever it is). Fed back with another
     ``out`` it reproduces the run."""
     return dataclasses.replace(
@@ -849,6 +876,8 @@ def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
         lam=default_lam(cfg),
         eval_seed=eval_seed(cfg) if problem.env is not None else cfg.eval_seed,
         csi_head=csi_head(cfg, problem) if cfg.algo == "csi" else cfg.csi_head,
+        activation=mlp_activation(cfg),
+        normalize_obs=normalizes_obs(cfg),
     )
 
 

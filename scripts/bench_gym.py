@@ -197,6 +197,19 @@ def lfd_config(task: str, demos: str, method: str, seed: int, args: argparse.Nam
     return cfg
 
 
+def mlp_settings(cfg: Any) -> tuple[str, bool]:
+    """The activation and observation scaling an lfd run uses: its flags, else the task's
+    (``train.task_defaults``)."""
+    return train.mlp_activation(cfg), train.normalizes_obs(cfg)
+
+
+def stored_mlp_settings(record: dict[str, Any]) -> tuple[str, bool]:
+    """What a stored lfd record ran with (a record older than the flags ran ReLU on raw
+    observations)."""
+    config = record.get("lfd_config", {})
+    return config.get("activation") or "relu", bool(config.get("normalize_obs") or False)
+
+
 def resolved_optim(cfg: Any) -> dict[str, Any]:
     """The optimiser settings an lfd run uses (``train.resolved_optim``: a dict in newer
     lfd_torch, an ``(optimizer, steps, lr)`` tuple before)."""
@@ -215,6 +228,7 @@ def run_lfd(
     problem.env.close()
     config = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("demos", "out")}
     config.update(resolved_optim(cfg))
+    config.update(zip(("activation", "normalize_obs"), mlp_settings(cfg), strict=True))
     return {
         "lfd_config": config,  # every TrainConfig field, the defaults the run chose written out
         "returns": metrics["eval_returns"],
@@ -430,7 +444,16 @@ def run_all(args: argparse.Namespace, command: str) -> list[dict[str, Any]]:
                     old, now = done.get(key), protocol(method, args, first_eval)
                     if old is None:
                         todo.append(method)
-                    elif old["data_sha256"] != sel.sha256 or old["protocol"] != now:
+                        continue
+                    if method != "bc":
+                        cfg = lfd_config(task, "demos.npz", method, seed, args)
+                        if stored_mlp_settings(old) != mlp_settings(cfg):
+                            raise BenchError(
+                                f"{records_path} holds {key} run with activation, normalize_obs "
+                                f"= {stored_mlp_settings(old)}; these flags and the task's "
+                                f"defaults give {mlp_settings(cfg)}: write to another --out"
+                            )
+                    if old["data_sha256"] != sel.sha256 or old["protocol"] != now:
                         raise BenchError(
                             f"{records_path} holds {key} from other data or flags "
                             f"({old['protocol']}, data {old['data_sha256'][:12]}; now {now}, data "

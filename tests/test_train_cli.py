@@ -353,6 +353,8 @@ def test_linear_score_run_directory_is_consistent(
         optimizer="subgradient",  # the linear score's default, written out
         weight_decay=0.0,
         lam=0.1,  # RCAL's lambda for a linear score, written out
+        activation="relu",  # no task default for a linear score: written out
+        normalize_obs=False,
         steps=20,
         no_progress=True,
         expert_horizon=10,

@@ -322,6 +322,26 @@ def test_reference_returns_are_the_recorded_experts() -> None:
         assert data.n_trajectories == entry["episodes"] and len(data) == entry["transitions"]
 
 
+def test_task_defaults_are_valid_flags_of_benchmarked_tasks() -> None:
+    """Every entry of MLP_TASK_DEFAULTS names a benchmarked task and sets only fields that a
+    flag sets, to a value the flag accepts (so a run resolves it exactly as the flag would)."""
+    from lfd_torch.config import build_parser
+    from lfd_torch.envs.reference import EXPERT_RETURNS, MLP_TASK_DEFAULTS
+
+    for task, settings in MLP_TASK_DEFAULTS.items():
+        assert task in EXPERT_RETURNS
+        assert set(settings) <= {"activation", "normalize_obs"}
+        argv = ["--env", task, "--score", "mlp"]
+        if "activation" in settings:
+            argv += ["--activation", str(settings["activation"])]
+        if "normalize_obs" in settings:
+            argv += ["--normalize-obs" if settings["normalize_obs"] else "--no-normalize-obs"]
+        flagged = vars(build_parser().parse_args(argv))
+        implied = train.parse_config(["--env", task, "--score", "mlp"])
+        assert train.mlp_activation(implied) == flagged["activation"]
+        assert train.normalizes_obs(implied) == flagged["normalize_obs"]
+
+
 def test_demo_episodes_keeps_the_first_trajectories(demos: Path, capsys) -> None:
     given = Transitions.load(demos)
     cfg = train.parse_config(["--demos", str(demos), *FAST, "--demo-episodes", "1"])
@@ -451,3 +471,40 @@ def test_rcal_lambda_defaults_by_score_and_is_written_out(
     assert trainer.lam == lam
     garnet = parse_config(["--algo", "rcal"])  # a Garnet run, linear by default
     assert train.rcal_lam(garnet) == 0.1
+
+
+def test_a_task_default_applies_to_mlp_runs_unless_a_flag_is_given(
+    demos: Path, tmp_path: Path, capsys, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``MLP_TASK_DEFAULTS`` sets the activation and the observation scaling of an ``--score
+    mlp`` run of its task; an explicit flag wins, another score or task takes ReLU on raw
+    observations, and ``config.json`` records what the run used."""
+    from lfd_torch.envs import reference
+
+    tanh = {"CartPole-v1": {"activation": "tanh", "normalize_obs": True}}
+    monkeypatch.setattr(reference, "MLP_TASK_DEFAULTS", tanh)
+    base = ["--demos", str(demos), *FAST, "--algo", "rcal", "--eval-episodes", "1"]
+    for extra, want in [
+        ([], ("tanh", True)),
+        (["--activation", "relu"], ("relu", True)),
+        (["--no-normalize-obs"], ("tanh", False)),
+        (["--score", "linear"], ("relu", False)),
+    ]:
+        out = tmp_path / f"r{len(list(tmp_path.iterdir()))}"
+        assert _run([*base, *extra, "--out", str(out)], capsys)[0] == 0
+        saved = json.loads((out / "config.json").read_text())
+        assert (saved["activation"], saved["normalize_obs"]) == want, extra
+        cfg = train.parse_config([*base, *extra])
+        problem = train.make_problem(cfg)
+        features = train.make_features(cfg, problem)
+        z = features(problem.transitions.states)
+        # standardised with D_R's states and successors: unit spread, unlike raw CartPole's
+        # (its coordinates' std are 0.3 and below here)
+        assert bool((z.std(0) - 1).abs().max() < 0.2) == want[1], extra
+        if cfg.score == "mlp":
+            score = train.make_score(cfg, features, 2)
+            assert isinstance(score, MLPScore) and score.activation == want[0]
+            act = score.net[1]
+            assert isinstance(act, torch.nn.Tanh if want[0] == "tanh" else torch.nn.ReLU)
+    garnet = train.parse_config(["--algo", "rcal", "--score", "mlp"])
+    assert (train.mlp_activation(garnet), train.normalizes_obs(garnet)) == ("relu", False)
