@@ -26,12 +26,14 @@ def expert_return(env_id: str) -> float | None:
 
 
 MLP_TASK_DEFAULTS: dict[str, dict[str, object]] = {
+    "MountainCar-v0": {"activation": "tanh", "normalize_obs": True},
     "LunarLander-v3": {"activation": "tanh", "normalize_obs": True},
 }
 """Task id -> the settings an ``--score mlp`` run of ``python -m lfd_torch.train`` takes when
 their flags are left out (``activation``, ``normalize_obs``; an explicit flag wins, and
-``config.json`` records what the run used). Chosen on the control benchmark and confirmed on
-held-out seeds (docs/control.md): on LunarLander-v3, from one expert episode, RCAL-MLP with tanh
-and standardised observations scored 0.912 (seeds 0-4) and 0.928 (seeds 5-9), against 0.543
-with ReLU on raw observations and 0.517 and 0.438 for behaviour cloning. A task not listed
-takes ReLU on raw observations."""
+``config.json`` records what the run used). Chosen on the control benchmark's seeds 0-4 and
+confirmed on seeds 5-9 (docs/control.md). From one expert episode, RCAL-MLP with tanh on
+standardised observations scored, on seeds 0-4 then 5-9: LunarLander-v3 0.912 and 0.928 (ReLU on
+raw observations 0.543 and 0.615, behaviour cloning 0.517 and 0.438); MountainCar-v0 0.769 and
+0.825 (ReLU 0.727 and 0.696, behaviour cloning 0.786 and 0.700). A task not listed takes ReLU
+on raw observations."""

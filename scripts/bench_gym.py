@@ -584,6 +584,14 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
                 f"{r['bc_batches']} minibatches of min({r['protocol']['bc_batch_size']}, "
                 "transitions)"
             )
+        if m != "bc":
+            used = dict.fromkeys(
+                (r["task"], *stored_mlp_settings(r)) for r in rows if r["method"] == m
+            )
+            extra = "; " + ", ".join(
+                f"{task} {act}{' on standardised observations' if norm else ''}"
+                for task, act, norm in used
+            )
         lines.append(f"- `{m}`: `{json.dumps(protocols[m], sort_keys=True)}`{extra}")
     lines += ["", "Produced by:", ""]
     for command in dict.fromkeys(r["command"] for r in rows):
