@@ -107,21 +107,22 @@ def test_bench_gym_records_report_and_resume(
     assert bench.main([*argv(experts, out), "--eval-episodes", "3"]) == 2
     assert len(read(out)) == len(rows)
 
-    # records run before the task's defaults changed are refused, not mixed in
+    # the records hold the settings the task's defaults gave; records run before those
+    # defaults changed are refused, not mixed in
+    from lfd_torch import train
     from lfd_torch.envs import reference
 
-    tanh = {"CartPole-v1": {"activation": "tanh", "normalize_obs": True}}
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(reference, "MLP_TASK_DEFAULTS", tanh)
-        assert bench.main(argv(experts, out)) == 2
-        assert "activation, normalize_obs = ('relu', False)" in capsys.readouterr().err
-    assert len(read(out)) == len(rows)
+    cfg = train.parse_config(["--env", "CartPole-v1", "--score", "mlp"])
+    stored = (train.mlp_activation(cfg), train.normalizes_obs(cfg))
     for r in rows:
         if r["method"] != "bc":
-            assert (r["lfd_config"]["activation"], r["lfd_config"]["normalize_obs"]) == (
-                "relu",
-                False,
-            )
+            assert (r["lfd_config"]["activation"], r["lfd_config"]["normalize_obs"]) == stored
+    other = {"CartPole-v1": {"activation": "elu", "normalize_obs": not stored[1]}}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(reference, "MLP_TASK_DEFAULTS", other)
+        assert bench.main(argv(experts, out)) == 2
+        assert f"activation, normalize_obs = {stored}" in capsys.readouterr().err
+    assert len(read(out)) == len(rows)
 
     # --report-only rebuilds the report from the records alone
     (out / "gym.md").unlink()

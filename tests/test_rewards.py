@@ -93,7 +93,7 @@ def test_csi_on_cartpole_writes_a_loadable_reward_network(demos: Path, tmp_path:
     from lfd_torch.features import ObservationFeatures
     from lfd_torch.scores import MLPScore
 
-    score = MLPScore(ObservationFeatures(4), 2)
+    score = MLPScore(ObservationFeatures(4), 2, activation=config["activation"])
     score.load_state_dict(torch.load(out / "score.pt", weights_only=True))
     problem = train.make_problem(
         train.parse_config(["--demos", str(demos), *FAST, "--algo", "csi"])
@@ -122,7 +122,8 @@ def test_csi_by_default_rewards_transitions_with_its_q_networks_j_star(
     assert json.loads((out / "config.json").read_text())["csi_head"] == "exact"
     model = load_reward(out / "reward.pt")
     assert isinstance(model, InverseBellmanReward) and model.gamma == 0.9
-    q = MLPScore(ObservationFeatures(4), 2)
+    activation = json.loads((out / "config.json").read_text())["activation"]
+    q = MLPScore(ObservationFeatures(4), 2, activation=activation)
     q.load_state_dict(torch.load(out / "score.pt", weights_only=True))
     env = LearnedReward(gymnasium.make("CartPole-v1"), model)
     obs, _ = env.reset(seed=5)

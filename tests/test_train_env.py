@@ -102,7 +102,7 @@ def test_env_run_directory_scores_on_held_out_seeds(demos: Path, tmp_path: Path,
     returns = np.load(out / "eval_returns.npy", allow_pickle=False)
     assert returns.shape == (3,)
     # a second method: the saved Q-network rolled out on the same seeds by hand
-    score = MLPScore(ObservationFeatures(4), 2, hidden=(64, 64))
+    score = MLPScore(ObservationFeatures(4), 2, hidden=(64, 64), activation=config["activation"])
     score.load_state_dict(torch.load(out / "score.pt", weights_only=True))
     env = gymnasium.make("CartPole-v1")
     by_hand = []
@@ -338,8 +338,8 @@ def test_task_defaults_are_valid_flags_of_benchmarked_tasks() -> None:
             argv += ["--normalize-obs" if settings["normalize_obs"] else "--no-normalize-obs"]
         flagged = vars(build_parser().parse_args(argv))
         implied = train.parse_config(["--env", task, "--score", "mlp"])
-        assert train.mlp_activation(implied) == flagged["activation"]
-        assert train.normalizes_obs(implied) == flagged["normalize_obs"]
+        assert train.mlp_activation(implied) == (flagged["activation"] or "relu")
+        assert train.normalizes_obs(implied) == bool(flagged["normalize_obs"])
 
 
 def test_demo_episodes_keeps_the_first_trajectories(demos: Path, capsys) -> None:

@@ -121,7 +121,8 @@ def test_cli_value_head_on_cartpole_writes_a_state_value_reward(tmp_path: Path) 
     assert train.main([*flags, "--no-progress", "--out", str(out)]) == 0
     model = load_reward(out / "reward.pt")
     assert isinstance(model, StateValueReward)
-    q = MLPScore(ObservationFeatures(4), 2)
+    activation = json.loads((out / "config.json").read_text())["activation"]
+    q = MLPScore(ObservationFeatures(4), 2, activation=activation)
     q.load_state_dict(torch.load(out / "score.pt", weights_only=True))
     obs = torch.randn(6, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
     with torch.no_grad():
