@@ -133,8 +133,7 @@ MLP_LAM_DEFAULT = 0.01
 """RCAL's lambda for ``--score mlp``. Chosen on the control-task benchmark (docs/control.md):
 with 0.1 the penalty over D_NE flattens the Q-network where there is no expert data, and
 RCAL-MLP (ReLU, raw observations) scored 0.004 from one LunarLander episode (0.54 with 0.01);
-over the benchmark's 13
-settings the mean normalised score went from 0.76 to 0.86."""
+over the benchmark's 13 settings the mean normalised score went from 0.76 to 0.86."""
 
 
 def default_lam(cfg: TrainConfig) -> float:

@@ -228,7 +228,7 @@ def run_lfd(
     problem.env.close()
     config = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("demos", "out")}
     config.update(resolved_optim(cfg))
-    config.update(zip(("activation", "normalize_obs"), mlp_settings(cfg), strict=True))
+    config["activation"], config["normalize_obs"] = mlp_settings(cfg)
     return {
         "lfd_config": config,  # every TrainConfig field, the defaults the run chose written out
         "returns": metrics["eval_returns"],
