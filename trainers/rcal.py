@@ -35,7 +35,7 @@ from lfd_torch.trainers.base import (
     constraint_weight,
 )
 from lfd_torch.trainers.classif import ClassifTrainer
-from lfd_torch.trainers.constraints import L1Sparsity, RewardConstraint
+from lfd_torch.trainers.constraints import L1Sparsity, RewardConstraint, StateOnlyReward
 from lfd_torch.trees import RegressionTreeFitter, predict_tree
 
 __all__ = ["RCALTrainer", "BoostedRCALTrainer"]
@@ -113,17 +113,25 @@ class _Criterion:
 
     For the trainer's own criterion only (see :meth:`BoostedRCALTrainer._hand_gradient`):
     Classif's large margin on D_CE plus ``w * L1Sparsity`` (exact ``mean |J*Q|`` with the model,
-    the sampled proxy over D_R without). The forward runs the torch operations of
-    :func:`~lfd_torch.losses.large_margin` and :func:`~lfd_torch.losses.implied_reward`, and the
-    gradient the operations autograd's backward of them runs, in the order it runs them (the
-    ``1/n`` of each mean, ``sgn`` for ``|.|``, the even split of ``amax``'s gradient among tied
-    maxima, index accumulation in row order, the contributions to ``q`` summed in the engine's
-    order): the same numbers, bit for bit, as ``torch.autograd.grad``
-    (``tests/trainers/test_boost_fast.py`` checks it), without building a graph each round.
+    the sampled proxy over D_R without), and with ``state_only`` a second term ``w2 *
+    StateOnlyReward`` (exact ``mean |J*Q - mean_b J*Q|``, or its sampled form over the
+    transitions of D_R that share a state). The forward runs the torch operations of
+    :func:`~lfd_torch.losses.large_margin`, :func:`~lfd_torch.losses.implied_reward` and the
+    penalties, and the gradient the operations autograd's backward of them runs, in the order it
+    runs them (the ``1/n`` of each mean, ``sgn`` for ``|.|``, the even split of ``amax``'s
+    gradient among tied maxima, index accumulation in row order, the contributions to ``q``
+    summed in the engine's order: the later-built nodes first): the same numbers, bit for bit,
+    as ``torch.autograd.grad`` (``tests/trainers/test_boost_fast.py`` checks it), without
+    building a graph each round.
     """
 
     def __init__(
-        self, position: Tensor, batch: Batch, mdp: TabularMDP | None, margin: float
+        self,
+        position: Tensor,
+        batch: Batch,
+        mdp: TabularMDP | None,
+        margin: float,
+        state_only: bool = False,
     ) -> None:
         from lfd_torch.losses import margin_matrix
 
@@ -137,6 +145,7 @@ class _Criterion:
         self.l_mat = margin_matrix(expert.actions, batch.n_actions, margin).to(torch.float64)
         self.flat_rows = self._flat(self.rows)
         self.mdp = mdp
+        self.state_only = state_only
         if mdp is not None:
             self.table_rows = position[: mdp.n_states]
             # all states are points, in order: q[table_rows] is q, and accumulating into zeros
@@ -152,6 +161,13 @@ class _Criterion:
             self.act_r = d_r.actions.unsqueeze(-1)
             self.terminated = d_r.terminated
             self.gamma = batch.gamma
+            if state_only:  # StateOnlyReward's groups: the transitions of each state of D_R
+                self.group = d_r.states
+                self.n_groups = int(d_r.states.max()) + 1
+                ones = torch.ones(len(d_r.states), dtype=torch.float64)
+                self.count = torch.zeros(self.n_groups, dtype=torch.float64).index_add(
+                    0, self.group, ones
+                )
 
     def _flat(self, rows: Tensor) -> Tensor:
         """The flat ``[P * A]`` index of each entry of ``q[rows]``, row by row."""
@@ -162,8 +178,78 @@ class _Criterion:
         the same sums in the same order (one entry after the other), as a weighted bincount."""
         return torch.bincount(flat, weights=grad.reshape(-1), minlength=size)
 
-    def __call__(self, q: Tensor, w: float) -> tuple[Tensor, Tensor | None, Tensor, Tensor]:
-        """``(data term, weighted L1 term or None when w == 0, total, gradient of total)``."""
+    def _reward(self, q: Tensor) -> tuple[Tensor, tuple[Tensor, ...]]:
+        """``J*Q`` (exact ``[S, A]`` or sampled ``[N_R]``) and what its backward needs."""
+        if self.mdp is not None:
+            table = q if self.identity else q[self.table_rows]
+            v = table.amax(-1)
+            # j_star: table - gamma_sa * expect(v), expect = (v[..., ns] * probs).sum(-1)
+            vi = v.take(self.next_states).reshape(self.probs.shape)
+            return table - self.gamma_sa * (vi * self.probs).sum(-1), (table, v)
+        s1 = q[self.rows_s]
+        q_sa = s1.gather(-1, self.act_r).squeeze(-1)
+        s2 = q[self.rows_n]
+        nv_max = s2.amax(-1)
+        nv = nv_max
+        if self.terminated is not None:
+            nv = torch.where(self.terminated, torch.zeros_like(nv_max), nv_max)
+        return q_sa - self.gamma * nv, (s1, s2, nv_max)
+
+    def _reward_backward(self, g_r: Tensor, saved: tuple[Tensor, ...], size: int) -> list[Tensor]:
+        """The contributions of ``J*Q``'s backward (gradient ``g_r``) to ``q``, in the order
+        the engine adds them."""
+        g_sub = -g_r
+        if self.mdp is not None:
+            table, v = saved
+            g_e = g_sub * self.gamma_sa
+            g_vi = g_e.unsqueeze(-1).expand(self.probs.shape) * self.probs
+            g_v = self._accumulate(self.next_states, g_vi, v.numel())
+            mask_v = table == v.unsqueeze(-1)
+            g_table = g_r + (g_v.unsqueeze(-1) / mask_v.sum(-1, keepdim=True)) * mask_v
+            if self.identity:
+                return [g_table + 0.0]
+            grad = torch.zeros(size // self.n_actions, self.n_actions, dtype=g_table.dtype)
+            return [grad.index_put_((self.table_rows,), g_table, accumulate=True)]
+        s1, s2, nv_max = saved
+        shape = (size // self.n_actions, self.n_actions)
+        g_nv = g_sub * self.gamma
+        if self.terminated is not None:
+            g_nv = torch.where(self.terminated, torch.zeros((), dtype=g_nv.dtype), g_nv)
+        mask_n = s2 == nv_max.unsqueeze(-1)
+        g_s2 = (g_nv.unsqueeze(-1) / mask_n.sum(-1, keepdim=True)) * mask_n
+        g_s1 = torch.zeros_like(s1).scatter_add_(-1, self.act_r, g_r.unsqueeze(-1))
+        grad_n = self._accumulate(self.flat_n, g_s2, size).reshape(shape)
+        grad_s = self._accumulate(self.flat_s, g_s1, size).reshape(shape)
+        # the engine runs the later-built nodes first: s' rows, then s rows
+        return [grad_n, grad_s]
+
+    def _state_only(self, r: Tensor) -> tuple[Tensor, Tensor]:
+        """StateOnlyReward's penalty at ``J*Q = r`` and the deviation it takes the mean of."""
+        if self.mdp is not None:
+            dev = r - r.mean(-1, keepdim=True)
+        else:
+            total = torch.zeros(self.n_groups, dtype=r.dtype).index_add(0, self.group, r)
+            dev = r - (total / self.count)[self.group]
+        return dev.abs().mean(), dev
+
+    def _state_only_backward(self, g_pen: Tensor, dev: Tensor) -> Tensor:
+        """The gradient of ``g_pen * penalty`` with respect to ``r``."""
+        g_dev = (g_pen.expand(dev.shape) / dev.numel()) * dev.sgn()  # mean of |dev|
+        if self.mdp is not None:
+            # dev = r - mean_b r: the mean's backward spreads -sum_b g_dev evenly over b
+            g_mean = (-g_dev).sum(-1, keepdim=True).expand(dev.shape) / dev.shape[-1]
+            return g_dev + g_mean
+        # dev = r - (total / count)[group], total = index_add(group, r)
+        g_x = torch.zeros(self.n_groups, dtype=dev.dtype).index_put_(
+            (self.group,), -g_dev, accumulate=True
+        )
+        return g_dev + (g_x / self.count).index_select(0, self.group)
+
+    def __call__(
+        self, q: Tensor, w: float, w2: float = 0.0
+    ) -> tuple[Tensor, list[Tensor | None], Tensor, Tensor]:
+        """``(data term, [weighted L1 term, weighted state-only term] (None where the weight
+        is 0; the second only with state_only), total, gradient of total)``."""
         one = torch.ones((), dtype=torch.float64)  # autograd.grad's grad_outputs
         size = q.numel()
         # -- data term: large_margin(q[rows], actions, margin)
@@ -172,26 +258,21 @@ class _Criterion:
         m = scores + self.l_mat
         mx = m.amax(-1)
         data = (mx - chosen).mean()
-        term: Tensor | None = None
+        weights = [w, w2] if self.state_only else [w]
+        terms: list[Tensor | None] = [None] * len(weights)
         constraint = torch.zeros((), dtype=torch.float64)
-        if w != 0:
-            if self.mdp is not None:
-                table = q if self.identity else q[self.table_rows]
-                v = table.amax(-1)
-                # j_star: table - gamma_sa * expect(v), expect = (v[..., ns] * probs).sum(-1)
-                vi = v.take(self.next_states).reshape(self.probs.shape)
-                r = table - self.gamma_sa * (vi * self.probs).sum(-1)
-            else:
-                s1 = q[self.rows_s]
-                q_sa = s1.gather(-1, self.act_r).squeeze(-1)
-                s2 = q[self.rows_n]
-                nv_max = s2.amax(-1)
-                nv = nv_max
-                if self.terminated is not None:
-                    nv = torch.where(self.terminated, torch.zeros_like(nv_max), nv_max)
-                r = q_sa - self.gamma * nv
-            term = w * r.abs().mean()
-            constraint = constraint + term
+        r: Tensor | None = None
+        saved: tuple[Tensor, ...] = ()
+        dev: Tensor | None = None
+        if any(x != 0 for x in weights):
+            r, saved = self._reward(q)
+            if w != 0:
+                term = w * r.abs().mean()
+                terms[0], constraint = term, constraint + term
+            if self.state_only and w2 != 0:
+                pen, dev = self._state_only(r)
+                term = w2 * pen
+                terms[1], constraint = term, constraint + term
         total = data + constraint
 
         # -- the gradient of total (autograd's backward, by hand)
@@ -202,34 +283,21 @@ class _Criterion:
             -1, self.act, (-g_d).unsqueeze(-1)
         )  # - chosen (gather)
         grad_data = self._accumulate(self.flat_rows, g_scores, size).reshape(q.shape)
-        if term is None:
-            return data, term, total, grad_data
-        g_pen = one * w
-        g_r = (g_pen.expand(r.shape) / r.numel()) * r.sgn()  # mean of |r|
-        g_sub = -g_r
-        if self.mdp is not None:
-            g_e = g_sub * self.gamma_sa
-            g_vi = g_e.unsqueeze(-1).expand(self.probs.shape) * self.probs
-            g_v = self._accumulate(self.next_states, g_vi, v.numel())
-            mask_v = table == v.unsqueeze(-1)
-            g_table = g_r + (g_v.unsqueeze(-1) / mask_v.sum(-1, keepdim=True)) * mask_v
-            if self.identity:
-                grad_con = g_table + 0.0
-            else:
-                grad_con = torch.zeros_like(q).index_put_(
-                    (self.table_rows,), g_table, accumulate=True
-                )
-            return data, term, total, grad_data + grad_con
-        g_nv = g_sub * self.gamma
-        if self.terminated is not None:
-            g_nv = torch.where(self.terminated, torch.zeros((), dtype=g_nv.dtype), g_nv)
-        mask_n = s2 == nv_max.unsqueeze(-1)
-        g_s2 = (g_nv.unsqueeze(-1) / mask_n.sum(-1, keepdim=True)) * mask_n
-        g_s1 = torch.zeros_like(s1).scatter_add_(-1, self.act_r, g_r.unsqueeze(-1))
-        grad_n = self._accumulate(self.flat_n, g_s2, size).reshape(q.shape)
-        grad_s = self._accumulate(self.flat_s, g_s1, size).reshape(q.shape)
-        # the engine runs the later-built nodes first: s' rows, then s rows, then the data term
-        return data, term, total, (grad_n + grad_s) + grad_data
+        if r is None:
+            return data, terms, total, grad_data
+        # each penalty has its own J*Q node in autograd's graph: the later-built (state-only)
+        # sends its contributions to q first, then L1's, then the data term's
+        parts: list[Tensor] = []
+        if dev is not None:
+            g_r2 = self._state_only_backward(one * w2, dev)
+            parts += self._reward_backward(g_r2, saved, size)
+        if w != 0:
+            g_r = (((one * w).expand(r.shape)) / r.numel()) * r.sgn()  # mean of |r|
+            parts += self._reward_backward(g_r, saved, size)
+        grad = parts[0]
+        for part in parts[1:]:
+            grad = grad + part
+        return data, terms, total, grad + grad_data
 
 
 class BoostedRCALTrainer(ClassifTrainer):
@@ -247,8 +315,9 @@ class BoostedRCALTrainer(ClassifTrainer):
     :meth:`build_score` and returns a fitted :class:`~lfd_torch.scores.BoostedScore`; it logs the
     same tags as the base loop (when its logger is enabled).
 
-    Fast path, same numbers: for its own criterion (Classif's data term, ``L1Sparsity`` alone,
-    an unbatched model or none) the gradient is computed by hand (:class:`_Criterion`) instead
+    Fast path, same numbers: for its own criterion (Classif's data term, ``L1Sparsity`` alone
+    or followed by :class:`~lfd_torch.trainers.constraints.StateOnlyReward`, an unbatched model
+    or none) the gradient is computed by hand (:class:`_Criterion`) instead
     of by autograd; the trees are fitted by :class:`~lfd_torch.trees.RegressionTreeFitter`
     (scikit-learn's builder without its per-call checks); each tree's predictions on the points
     are kept, and the fitted score is given the table of its points. A subclass that overrides
@@ -335,16 +404,20 @@ class BoostedRCALTrainer(ClassifTrainer):
         self, position: Tensor, batch: Batch, mdp: TabularMDP | None
     ) -> _Criterion | None:
         """The hand-written criterion when it is this trainer's criterion, else None."""
+        kinds = [type(c) for c, _ in self.constraints]
         own = (
             not self.reference
             and type(self).data_loss is ClassifTrainer.data_loss
             and type(self).objective is GradientTrainer.objective
-            and len(self.constraints) == 1
-            and type(self.constraints[0][0]) is L1Sparsity
+            and kinds in ([L1Sparsity], [L1Sparsity, StateOnlyReward])
             and (mdp is None or not mdp.batch_shape)
             and position.device.type == "cpu"
         )
-        return _Criterion(position, batch, mdp, self.margin) if own else None
+        if own and kinds[1:] and mdp is None and batch.transitions.states.dtype.is_floating_point:
+            own = False  # StateOnlyReward's own error for continuous states
+        if not own:
+            return None
+        return _Criterion(position, batch, mdp, self.margin, state_only=len(kinds) == 2)
 
     def tree_fitter(self) -> RegressionTreeFitter:
         """What fits each round's tree: ``fit(design, target) -> tree``, the tree predicting
@@ -380,13 +453,18 @@ class BoostedRCALTrainer(ClassifTrainer):
         for t in range(n_steps + 1):
             if criterion is not None:
                 # the hand-written gradient: the numbers autograd gives (see _Criterion)
-                w = constraint_weight(self.constraints[0][1], offset + t) if constrained else 0
-                data, term, total, grad = criterion(values, w)
+                ws = [
+                    constraint_weight(weight, offset + t) if constrained else 0
+                    for _, weight in self.constraints
+                ]
+                data, terms, total, grad = criterion(values, *ws)
+                constraint = torch.zeros((), dtype=total.dtype)
                 if constrained:
-                    self.penalties = {} if term is None else {names[0]: term}
-                    constraint = torch.zeros((), dtype=total.dtype) if term is None else term
-                else:
-                    constraint = torch.zeros((), dtype=total.dtype)
+                    self.penalties = {}
+                    for name, term in zip(names, terms, strict=True):
+                        if term is not None:
+                            self.penalties[name] = term
+                            constraint = constraint + term
             else:
                 q = values.clone().requires_grad_(True)
                 point_score = _PointScore(q, position)

@@ -24,7 +24,7 @@ from lfd_torch.data import Batch, Transitions
 from lfd_torch.features import CoordinateFeatures
 from lfd_torch.logging import RunLogger
 from lfd_torch.scores import BoostedScore
-from lfd_torch.trainers.constraints import L1Sparsity, L2Reward
+from lfd_torch.trainers.constraints import L1Sparsity, L2Reward, StateOnlyReward
 from lfd_torch.trainers.rcal import BoostedRCALTrainer, _PointScore
 from lfd_torch.trees import RegressionTreeFitter, _builder_matches, predict_tree
 from tests.conftest import small_problem
@@ -98,18 +98,32 @@ PROBLEM = small_problem()
     terminals=st.booleans(),
     lam=st.sampled_from([0.0, 0.1, 0.37, 2.0]),
     margin=st.sampled_from([1.0, 0.5]),
+    state_only=st.sampled_from([None, 0.0, 0.3, 10.0]),
 )
 def test_hand_gradient_is_autograds_bit_for_bit(
-    seed: int, known: bool, ties: bool, terminals: bool, lam: float, margin: float
+    seed: int,
+    known: bool,
+    ties: bool,
+    terminals: bool,
+    lam: float,
+    margin: float,
+    state_only: float | None,
 ) -> None:
+    """L1 alone, or L1 then the state-only prior (None: no prior; 0.0: a prior of weight 0)."""
     batch, mdp, g = PROBLEM
     if terminals:
         batch = _with_terminals(batch)
     model = mdp if known else None
     _, position = _points(batch, known)
     n_points = int(position.max()) + 1
+    extra = [] if state_only is None else [(StateOnlyReward(), state_only)]
     trainer = BoostedRCALTrainer(
-        features=CoordinateFeatures(g.coords), lam=lam, steps=1, margin=margin, seed=0
+        features=CoordinateFeatures(g.coords),
+        lam=lam,
+        steps=1,
+        margin=margin,
+        seed=0,
+        extra_constraints=extra,
     )
     criterion = trainer._hand_gradient(position, batch, model)
     assert criterion is not None
@@ -120,10 +134,16 @@ def test_hand_gradient_is_autograds_bit_for_bit(
         q = torch.tensor(gen.standard_normal((n_points, 5)))
     for constrained in (False, True):
         total, data, grad = _autograd(trainer, q, position, batch, model, constrained)
-        d, term, tot, hand = criterion(q, lam if constrained else 0.0)
+        weights = [lam] + ([] if state_only is None else [state_only])
+        d, terms, tot, hand = criterion(q, *[w if constrained else 0.0 for w in weights])
         assert torch.equal(bits(hand), bits(grad))
         assert (tot.item(), d.item()) == (total, data)
-        assert (term is None) == (not constrained or lam == 0)
+        assert [t is None for t in terms] == [not constrained or w == 0 for w in weights]
+        if constrained:  # each term is the trainer's weighted penalty, bit for bit
+            trainer.objective(_PointScore(q, position), batch, model, 0)
+            names = trainer.constraint_names()
+            got = {n: t.item() for n, t in zip(names, terms, strict=True) if t is not None}
+            assert got == {n: t.item() for n, t in trainer.penalties.items()}
 
 
 def test_hand_gradient_splits_tied_maxima_evenly() -> None:
@@ -158,6 +178,11 @@ def test_the_autograd_path_is_kept_for_other_criteria() -> None:
         assert trainer._hand_gradient(position, batch, mdp) is None
     own = BoostedRCALTrainer(features=coords, lam=0.0)
     assert own._hand_gradient(position, batch, mdp) is not None
+    prior = BoostedRCALTrainer(features=coords, extra_constraints=[(StateOnlyReward(), 10.0)])
+    assert prior._hand_gradient(position, batch, mdp) is not None  # CSI+state-only's step
+    first = BoostedRCALTrainer(features=coords, lam=0.0)
+    first.constraints = [(StateOnlyReward(), 1.0), (L1Sparsity(), 0.1)]  # another order
+    assert first._hand_gradient(position, batch, mdp) is None
 
 
 # --------------------------------------------------------------------------- trees
@@ -235,6 +260,10 @@ def _fit(known: bool, reference: bool, terminals: bool = False, **kwargs: Any) -
         (False, True, {"steps": 20, "lam": 0.5, "max_depth": 3}),
         (True, False, {"steps": 15, "lam": lambda step: 0.05 * (step % 3)}),
         (True, False, {"steps": 10, "lam": 0.0, "classif_steps": 25}),
+        # CSI+state-only's RCAL step: L1 then the state-only prior, exact and sampled
+        (True, False, {"steps": 20, "lam": 0.1, "extra_constraints": [(StateOnlyReward(), 10.0)]}),
+        (False, True, {"steps": 20, "lam": 0.1, "extra_constraints": [(StateOnlyReward(), 1.0)]}),
+        (True, False, {"steps": 10, "lam": 0.0, "extra_constraints": [(StateOnlyReward(), 2.0)]}),
     ],
 )
 def test_fast_fit_is_the_reference_fit(known: bool, terminals: bool, kwargs: dict) -> None:
