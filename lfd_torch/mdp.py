@@ -38,6 +38,7 @@ __all__ = [
     "value_iteration",
     "policy_iteration",
     "solve",
+    "solve_each",
     "q_star",
     "greedy_tolerance",
     "greedy_set",
@@ -584,6 +585,154 @@ def _csr_richardson(
             break
         x = x_new
     return torch.from_numpy(x).to(b.device).reshape(n, s)
+
+
+def _csr_richardson_each(
+    index: Tensor, weight: Tensor, b: Tensor, gamma: Tensor, v: Tensor, tol: float
+) -> Tensor:
+    """:func:`_csr_richardson` with its stopping rule applied to each chain alone: chain ``i``'s
+    values are those of ``_csr_richardson`` on chain ``i`` by itself, bit for bit (a row of the
+    block-diagonal product sums that row's entries only, in their order; the other operations
+    are elementwise). A chain that has stopped leaves the matrix."""
+    n, s, k = index.shape
+    g = float(gamma.max())
+    bound = tol * (1 - g) / max(g, 1e-300)
+    idx_np = index.detach().cpu()
+    w_np = weight.detach().cpu()
+    bb_all = b.detach().cpu().numpy().reshape(n, s)
+    gv_all = gamma.detach().cpu().numpy().reshape(-1)
+    out = np.empty((n, s))
+    active = np.arange(n)
+    x = v.detach().cpu().numpy().reshape(n, s).copy()
+
+    def program(members: np.ndarray) -> tuple[Any, np.ndarray, np.ndarray]:
+        m = len(members)
+        sel = torch.from_numpy(members)
+        offset = (torch.arange(m) * s).reshape(m, 1, 1)
+        chain = chain_csr((idx_np[sel] + offset).reshape(m * s, k), w_np[sel].reshape(m * s, k))
+        return csr_matvec(chain), bb_all[members].reshape(-1), np.repeat(gv_all[members], s)
+
+    p, bb, gv = program(active)
+    flat = x.reshape(-1)
+    for it in range(1, 100_001):
+        flat_new = bb + gv * p(flat)
+        if it % _CHECK_EVERY == 0:
+            step = np.abs(flat_new - flat).reshape(len(active), s).max(-1)
+            done = step <= bound
+            if done.any():
+                rows = flat_new.reshape(len(active), s)
+                out[active[done]] = rows[done]
+                if done.all():
+                    break
+                active = active[~done]
+                flat_new = rows[~done].reshape(-1)
+                p, bb, gv = program(active)
+        flat = flat_new
+    else:  # pragma: no cover - the contraction always stops
+        out[active] = flat.reshape(len(active), s)
+    return torch.from_numpy(out).to(b.device)
+
+
+def _evaluate_each(
+    mdp: TabularMDP, policy: Tensor, r: Tensor, method: EvalMethod, tol: float, x0: Tensor
+) -> Tensor:
+    """:func:`policy_evaluation` of ``n`` policies ``[n, S, A]`` (rewards ``[n, S, A]``, start
+    values ``[n, S]``) of an unbatched ``mdp``, each as if evaluated alone (``dense`` or CPU
+    ``csr``)."""
+    if method == "dense":
+        return policy_evaluation(mdp, policy, r, method="dense")
+    r_pi = (policy * r).sum(-1)
+    index, weight = _policy_table(mdp, policy)
+    gamma = mdp.gamma.reshape(1, 1).expand(r_pi.shape[0], 1).to(torch.float64)
+    return _csr_richardson_each(index, weight, r_pi, gamma, x0.to(torch.float64), tol)
+
+
+def solve_each(
+    mdp: TabularMDP,
+    rewards: Tensor,
+    *,
+    init: Sequence[Tensor | None] | None = None,
+    method: EvalMethod = "auto",
+    tol: float = 1e-11,
+    loose_tol: float = 1e-6,
+    max_iter: int = 1_000,
+) -> list[Solution]:
+    """``[solve(mdp, rewards[i], init=init[i], method=method) for i]``, the same solutions bit
+    for bit, computed in lockstep: the policy evaluations of the problems still iterating run
+    as one batched program (dense LU, or the CPU ``csr`` sweeps with each chain's own stopping
+    rule), and each problem keeps its own policy, tolerance and iteration count, as
+    :func:`policy_iteration` does for it alone. Other evaluation methods loop over the
+    problems. ``mdp`` is unbatched; ``rewards`` is ``[n, S, A]``."""
+    if mdp.batch_shape:
+        raise ValueError("solve_each takes one MDP and many rewards; loop over mdp[i]")
+    r = rewards.to(torch.float64)
+    if r.dim() != 3 or tuple(r.shape[1:]) != (mdp.n_states, mdp.n_actions):
+        raise ValueError(
+            f"rewards must be [n, S, A] with S, A = {mdp.n_states}, {mdp.n_actions}, got "
+            f"{tuple(r.shape)}"
+        )
+    n, s, a = r.shape
+    inits: list[Tensor | None] = [None] * n if init is None else list(init)
+    if len(inits) != n:
+        raise ValueError(f"init needs one entry per reward: {len(inits)} for {n}")
+    resolved = resolve_method(mdp, method)
+    lockstep = resolved == "dense" or (resolved == "csr" and r.device.type == "cpu")
+    if not lockstep or n == 1:
+        return [
+            policy_iteration(
+                mdp,
+                r[i],
+                method=method,
+                tol=tol,
+                loose_tol=loose_tol,
+                max_iter=max_iter,
+                init=inits[i],
+            )
+            for i in range(n)
+        ]
+    act = torch.zeros(n, s, dtype=torch.int64, device=r.device)
+    for i, start in enumerate(inits):
+        if start is not None:
+            start = start.to(device=r.device, dtype=torch.int64)
+            if bool(((start < 0) | (start >= a)).any()):
+                lo, hi = int(start.min()), int(start.max())
+                raise ValueError(f"init must hold actions in [0, {a}), got {lo}..{hi}")
+            act[i] = start.expand(s)
+    v = torch.zeros(n, s, dtype=torch.float64, device=r.device)
+    eval_tol = [max(tol, loose_tol)] * n
+    its = [0] * n
+    out: list[Solution | None] = [None] * n
+    pending = list(range(n))
+    while pending:
+        # the problems evaluated at one tolerance run together
+        for t in sorted({eval_tol[i] for i in pending}, reverse=True):
+            group = [i for i in pending if eval_tol[i] == t]
+            sel = torch.tensor(group, device=r.device)
+            for i in group:
+                its[i] += 1
+                if its[i] > max_iter:
+                    raise RuntimeError(
+                        f"policy iteration did not converge in {max_iter} iterations"
+                    )
+            pi = torch.nn.functional.one_hot(act[sel], a).to(torch.float64)
+            vg = _evaluate_each(mdp, pi, r[sel], resolved, t, v[sel])
+            v[sel] = vg
+            q = r[sel] + mdp._gamma_sa(vg) * mdp.expect(vg)
+            q_cur = q.gather(-1, act[sel].unsqueeze(-1)).squeeze(-1)
+            best_val, best = q.max(-1)
+            margin = greedy_tolerance(q).squeeze(-1) + (2 * t if t > tol else 0.0)
+            switch = best_val > q_cur + margin
+            moved = switch.any(-1).tolist()
+            act[sel] = torch.where(switch, best, act[sel])  # a stable problem keeps its policy
+            for j, i in enumerate(group):
+                if moved[j]:
+                    continue
+                if t > tol:
+                    eval_tol[i] = tol  # stable: confirm it with an exact evaluation
+                else:
+                    out[i] = Solution(q[j], _first_greedy(q[j]), its[i])
+        pending = [i for i in pending if out[i] is None]
+    return [sol for sol in out if sol is not None]
 
 
 def q_pi(

@@ -10,6 +10,8 @@ sample-based estimates are in :mod:`lfd_torch.batch_rl`.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -27,6 +29,7 @@ __all__ = [
     "exact_feature_expectations",
     "exact_feature_values",
     "exact_mean_feature_values",
+    "exact_mean_feature_values_each",
     "occupancy",
 ]
 
@@ -123,6 +126,93 @@ def _adjoint_occupancy_csr(index: Tensor, weight: Tensor, g: float, bound: float
         if step <= bound:
             return torch.from_numpy(y)
     raise RuntimeError("the adjoint fixed point did not converge (is gamma < 1?)")
+
+
+def _adjoint_occupancy_csr_each(index: Tensor, weight: Tensor, g: float, bound: float) -> Tensor:
+    """:func:`_adjoint_occupancy_csr` of ``n`` chains ``[n, S, K]`` in lockstep, each with its
+    own stopping rule: chain ``i``'s occupancy is that of ``_adjoint_occupancy_csr`` on chain
+    ``i`` alone, bit for bit (a row of the block-diagonal ``P^T`` holds that chain's entries in
+    their order; each chain's step is summed on its own slice). ``[n, S]``."""
+    n, s, k = index.shape
+    out = np.empty((n, s))
+    rho1 = np.full(s, 1.0 / s)
+
+    def program(members: list[int]) -> Any:
+        sel = torch.tensor(members)
+        offset = (torch.arange(len(members)) * s).reshape(-1, 1, 1)
+        rows = (index[sel] + offset).reshape(-1, k)
+        return csr_matvec(chain_csr(rows, weight[sel].reshape(-1, k), transpose=True))
+
+    active = list(range(n))
+    pt = program(active)
+    rho = np.tile(rho1, n)
+    y = rho.copy()
+    for _ in range(100_000):
+        y_new = rho + g * pt(y)
+        diff = np.abs(y_new - y)
+        finished = []
+        for j in range(len(active)):
+            part = diff[j * s : (j + 1) * s]
+            step = float(part.sum())
+            if abs(step - bound) <= 1e-8 * bound:
+                step = float(torch.from_numpy(part).sum())
+            if step <= bound:
+                finished.append(j)
+        y = y_new
+        if finished:
+            rows = y.reshape(len(active), s)
+            for j in finished:
+                out[active[j]] = rows[j]
+            keep = [j for j in range(len(active)) if j not in finished]
+            if not keep:
+                return torch.from_numpy(out)
+            active = [active[j] for j in keep]
+            y = rows[keep].reshape(-1)
+            rho = np.tile(rho1, len(active))
+            pt = program(active)
+    raise RuntimeError("the adjoint fixed point did not converge (is gamma < 1?)")
+
+
+def exact_mean_feature_values_each(
+    mdp: TabularMDP, policies: Tensor, xi_table: Tensor, *, dense: Tensor | None = None
+) -> list[Tensor]:
+    """``[exact_mean_feature_values(mdp, policies[i], xi_table, dense=dense) for i]``, bit for
+    bit, with the occupancies of the ``n`` policies ``[n, S, A]`` computed in lockstep: one
+    batched LU solve (the dense route), or the CPU sweeps of :func:`_adjoint_occupancy_csr`
+    over a block-diagonal matrix, each policy with its own stopping rule. The other routes
+    loop over the policies."""
+    n = policies.shape[0]
+    s = mdp.n_states
+    iterative = resolve_method(mdp) == "richardson"
+    cpu_sweeps = policies.device.type == "cpu" and csr_matches_index_add()
+    lockstep = (iterative and cpu_sweeps) or (s <= DENSE_KERNEL_MAX_STATES and not iterative)
+    if mdp.batch_shape or n == 1 or not lockstep:
+        return [exact_mean_feature_values(mdp, pi, xi_table, dense=dense) for pi in policies]
+    pis = policies.to(torch.float64)
+    xi = xi_table.to(torch.float64)
+    xi_pis = [torch.einsum("sa,sak->sk", pi, xi) for pi in pis]  # [S, k] each
+    g = float(mdp.gamma)
+    if iterative:
+        from lfd_torch.mdp import _policy_table
+
+        # each chain as _adjoint_occupancy builds it alone (a deterministic policy's has the
+        # chosen action's successors only): the chains of one width run together
+        tables = [_policy_table(mdp, pi) for pi in pis]
+        occ: list[Tensor | None] = [None] * n
+        for width in {t[0].shape[-1] for t in tables}:
+            group = [i for i in range(n) if tables[i][0].shape[-1] == width]
+            index = torch.stack([tables[i][0] for i in group])
+            weight = torch.stack([tables[i][1] for i in group])
+            ys = _adjoint_occupancy_csr_each(index, weight, g, 1e-13 / max(g, 1e-300))
+            for j, i in enumerate(group):
+                occ[i] = ys[j]
+        return [yi @ xi_pis[i] for i, yi in enumerate(occ) if yi is not None]
+    p = mdp.dense_transitions() if dense is None else dense
+    p_pi = torch.stack([torch.einsum("sa,sat->st", pi, p) for pi in pis])
+    eye = torch.eye(s, dtype=torch.float64, device=p_pi.device)
+    rho = torch.full((s, 1), 1.0 / s, dtype=torch.float64, device=p_pi.device)
+    y = torch.linalg.solve((eye - g * p_pi).transpose(-2, -1), rho)
+    return [(y[i].T @ xi_pis[i]).squeeze(0) for i in range(n)]
 
 
 def exact_mean_feature_values(

@@ -15,8 +15,8 @@ of the solver's Q, SPEC section 6) and ``mu^pi(rho)``, the mean over all states 
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Protocol, runtime_checkable
+from collections.abc import Callable, Sequence
+from typing import Protocol, cast, runtime_checkable
 
 import torch
 from torch import Tensor
@@ -34,8 +34,13 @@ from lfd_torch.batch_rl import (
 )
 from lfd_torch.data import Transitions
 from lfd_torch.features import StateActionFeatures, StateFeatures, TabularFeatures
-from lfd_torch.mdp import TabularMDP, fast_method, resolve_method, solve
-from lfd_torch.occupancy import DENSE_KERNEL_MAX_STATES, exact_mean_feature_values, occupancy
+from lfd_torch.mdp import TabularMDP, fast_method, resolve_method, solve, solve_each
+from lfd_torch.occupancy import (
+    DENSE_KERNEL_MAX_STATES,
+    exact_mean_feature_values,
+    exact_mean_feature_values_each,
+    occupancy,
+)
 from lfd_torch.setpolicy import greedy_policy
 
 __all__ = [
@@ -43,6 +48,8 @@ __all__ = [
     "Solver",
     "ExactSolver",
     "LSPISolver",
+    "solve_many",
+    "feature_expectations_many",
     "mean_feature_expectation",
     "RewardFeatureTable",
     "DENSE_LIMIT",
@@ -345,3 +352,92 @@ class LSPISolver:
             system=self.system,
         )
         return mean_feature_expectation(pi, mu(self._all_states))
+
+
+def _same_model(a: TabularMDP, b: TabularMDP) -> bool:
+    """The same kernel and discount (the same tensors, or equal ones; rewards are ignored)."""
+    pairs = ((a.next_states, b.next_states), (a.probs, b.probs), (a.gamma, b.gamma))
+    return a is b or all(x is y or (x.shape == y.shape and torch.equal(x, y)) for x, y in pairs)
+
+
+def _lockstep_groups(solvers: Sequence[Solver]) -> list[list[int]]:
+    """``solvers`` split into groups that :func:`solve_many` runs in lockstep: exact solvers of
+    one model (the same kernel and discount) with dense reward feature tables of one shape;
+    every other solver alone."""
+    groups: list[list[int]] = []
+    for i, solver in enumerate(solvers):
+        if type(solver) is ExactSolver and isinstance(solver.xi_table, Tensor):
+            for group in groups:
+                first = solvers[group[0]]
+                if (
+                    type(first) is ExactSolver
+                    and isinstance(first.xi_table, Tensor)
+                    and first.xi_table.shape == solver.xi_table.shape
+                    and _same_model(first.mdp, solver.mdp)
+                ):
+                    group.append(i)
+                    break
+            else:
+                groups.append([i])
+        else:
+            groups.append([i])
+    return groups
+
+
+def solve_many(solvers: Sequence[Solver], rewards: Sequence[RewardLike]) -> list[Tensor]:
+    """``[solver.solve(reward) for solver, reward in zip(solvers, rewards)]``, the same policies
+    bit for bit; exact solvers of one model solve in lockstep (:func:`~lfd_torch.mdp.
+    solve_each`: one batched evaluation program for the problems still iterating)."""
+    if len(solvers) != len(rewards):
+        raise ValueError(
+            f"solve_many needs one reward per solver: {len(rewards)} for {len(solvers)}"
+        )
+    out: list[Tensor | None] = [None] * len(solvers)
+    for group in _lockstep_groups(solvers):
+        if len(group) == 1:
+            out[group[0]] = solvers[group[0]].solve(rewards[group[0]])
+            continue
+        exact = [cast(ExactSolver, solvers[i]) for i in group]
+        mdp = exact[0].mdp
+        tables = torch.stack(
+            [_reward_table(rewards[i], mdp.n_states, mdp.n_actions, mdp.device) for i in group]
+        )
+        inits = [s._last_actions for s in exact]
+        sols = solve_each(mdp, tables, init=inits, method=exact[0]._method)
+        for i, solver, sol in zip(group, exact, sols, strict=True):
+            solver.calls += 1
+            solver._last_actions = sol.policy.argmax(-1)
+            out[i] = greedy_policy(sol.q)
+    return [p for p in out if p is not None]
+
+
+def feature_expectations_many(
+    solvers: Sequence[Solver], policies: Sequence[Tensor]
+) -> list[Tensor]:
+    """``[solver.feature_expectations(policy) for ...]``, the same numbers bit for bit; exact
+    solvers of one model and equal reward feature tables in lockstep
+    (:func:`~lfd_torch.occupancy.exact_mean_feature_values_each`)."""
+    if len(solvers) != len(policies):
+        raise ValueError(
+            f"feature_expectations_many needs one policy per solver: {len(policies)} for "
+            f"{len(solvers)}"
+        )
+    out: list[Tensor | None] = [None] * len(solvers)
+    for group in _lockstep_groups(solvers):
+        first = solvers[group[0]]
+        xi = first.xi_table if isinstance(first, ExactSolver) else None
+        tables = [cast(ExactSolver, solvers[i]).xi_table for i in group] if xi is not None else []
+        same = isinstance(xi, Tensor) and all(
+            t is xi or (isinstance(t, Tensor) and torch.equal(t, xi)) for t in tables
+        )
+        if len(group) == 1 or not same:
+            for i in group:
+                out[i] = solvers[i].feature_expectations(policies[i])
+            continue
+        assert isinstance(first, ExactSolver) and isinstance(xi, Tensor)
+        mus = exact_mean_feature_values_each(
+            first.mdp, torch.stack([policies[i] for i in group]), xi, dense=first._dense
+        )
+        for i, mu in zip(group, mus, strict=True):
+            out[i] = mu
+    return [m for m in out if m is not None]

@@ -301,12 +301,13 @@ class Trainer:
         run.own_seconds = time.perf_counter() - start
         return run
 
-    def _end(self, run: _Run) -> FitResult:
-        """:meth:`fit` after the torch loop: :meth:`finish`, the metrics, the final
-        evaluation and the learner's seconds."""
+    def _end(self, run: _Run, finished: FitResult | None = None) -> FitResult:
+        """:meth:`fit` after the torch loop: :meth:`finish` (or its result ``finished``, made
+        by :func:`lfd_torch.trainers.batched.fit_many` beside other fits), the metrics, the
+        final evaluation and the learner's seconds."""
         start = time.perf_counter()
         batch, mdp, score, evaluate = run.batch, run.mdp, run.score, run.evaluate
-        result = self.finish(score, batch, mdp)
+        result = self.finish(score, batch, mdp) if finished is None else finished
         result.history = run.history + result.history
         if result.score is not None:
             with torch.no_grad():

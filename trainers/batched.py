@@ -24,6 +24,13 @@ sparsity, :class:`~lfd_torch.trainers.constraints.L2Reward` and
 :class:`~lfd_torch.trainers.constraints.StateOnlyReward`, with constant weights. Any other
 trainer (a user's subclass included) is fitted by its own :meth:`fit`, so :func:`fit_many` is
 always correct and fast where it can be.
+
+Proj, MWAL and MMP (any :class:`~lfd_torch.trainers.trajectory_matching.TrajectoryMatchingTrainer`
+that keeps the base class's loop; its hooks may be a user's) run in lockstep instead
+(:func:`~lfd_torch.trainers.trajectory_matching.fit_matching`): step t of every fit, then step
+t + 1, the exact solves and feature expectations of one model as one batched program. Their
+results are their own fits' bit for bit (``tests/trainers/test_matching_lockstep.py``); LSPI's
+solves (no model) still run one problem at a time.
 """
 
 from __future__ import annotations
@@ -45,6 +52,11 @@ from lfd_torch.trainers.classif import ClassifTrainer
 from lfd_torch.trainers.constraints import L1Sparsity, L2Reward, StateOnlyReward
 from lfd_torch.trainers.rcal import RCALTrainer
 from lfd_torch.trainers.scirl import SCIRLScore, SCIRLTrainer
+from lfd_torch.trainers.trajectory_matching import (
+    TrajectoryMatchingTrainer,
+    fit_matching,
+    lockstep_matchable,
+)
 
 __all__ = ["fit_many", "batchable"]
 
@@ -82,8 +94,9 @@ def fit_many(
 ) -> list[FitResult]:
     """``[trainers[i].fit(batches[i], mdp=mdps[i], evaluate=evaluates[i])]``, with the torch
     loops of the fits that can share one (:func:`batchable`, same class, settings, basis and
-    model) run as one batched program. Each result's ``seconds`` counts its own work and its
-    share of the batched loop."""
+    model) run as one batched program, and the trajectory-matching fits of one
+    ``n_iterations`` in lockstep. Each result's ``seconds`` counts its own work and its share
+    of the batched loop."""
     n = len(trainers)
     mdps = [None] * n if mdps is None else list(mdps)
     evaluates = [None] * n if evaluates is None else list(evaluates)
@@ -99,7 +112,13 @@ def fit_many(
     groups: dict[Any, list[int]] = {}
     gradient: dict[int, GradientTrainer] = {}
     bases: list[Tensor] = []  # the distinct non-tabular bases of the fits (_basis_table)
+    matching: dict[int, list[int]] = {}  # trajectory-matching fits by n_iterations
     for i, (trainer, batch) in enumerate(zip(trainers, batches, strict=True)):
+        if lockstep_matchable(trainer) and batch.n_states is not None:
+            assert isinstance(trainer, TrajectoryMatchingTrainer)
+            runs[i] = trainer._begin(batch, mdps[i], evaluates[i])
+            matching.setdefault(trainer.n_iterations, []).append(i)
+            continue
         if not batchable(trainer) or batch.n_states is None:
             results[i] = trainer.fit(batch, mdp=mdps[i], evaluate=evaluates[i])
             continue
@@ -123,8 +142,27 @@ def fit_many(
         for i in members:
             runs[i].shared_seconds = share
             results[i] = trainers[i]._end(runs[i])
+    for members in matching.values():
+        _fit_matching([trainers[i] for i in members], [runs[i] for i in members], results, members)
     assert all(r is not None for r in results)
     return [r for r in results if r is not None]
+
+
+def _fit_matching(
+    trainers: list[Trainer], runs: list[_Run], results: list[FitResult | None], where: list[int]
+) -> None:
+    """Proj, MWAL and MMP fits in lockstep (:func:`~lfd_torch.trainers.trajectory_matching.
+    fit_matching`: exact solves of one model as one batched program), each result the one its
+    own ``fit`` gives; each fit's seconds count its own setup and its share of the loop."""
+    matchers = [t for t in trainers if isinstance(t, TrajectoryMatchingTrainer)]
+    assert len(matchers) == len(trainers)
+    start = time.perf_counter()
+    problems = [t.problem(r.batch, r.mdp) for t, r in zip(matchers, runs, strict=True)]
+    fitted = fit_matching(matchers, problems)
+    share = (time.perf_counter() - start) / len(trainers)
+    for trainer, run, result, i in zip(matchers, runs, fitted, where, strict=True):
+        run.shared_seconds = share
+        results[i] = trainer._end(run, result)
 
 
 def _first_of_each(values: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -20,6 +20,7 @@ or ``psi(s) ⊗ e_a``; ``psi`` is the run's basis, also used by LSPI and LSTD-mu
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
@@ -33,7 +34,14 @@ from lfd_torch.batch_rl import DENSE_LIMIT, RewardFeatures, lstd_mu, monte_carlo
 from lfd_torch.data import Transitions
 from lfd_torch.features import StateActionFeatures, StateFeatures, tabled
 from lfd_torch.mdp import TabularMDP
-from lfd_torch.solvers import ExactSolver, LSPISolver, RewardFeatureTable, Solver
+from lfd_torch.solvers import (
+    ExactSolver,
+    LSPISolver,
+    RewardFeatureTable,
+    Solver,
+    feature_expectations_many,
+    solve_many,
+)
 from lfd_torch.trainers.base import Batch, FitResult, Trainer, TrainerOptions
 
 __all__ = [
@@ -43,6 +51,8 @@ __all__ = [
     "Outcome",
     "TrajectoryMatchingRun",
     "TrajectoryMatchingTrainer",
+    "fit_matching",
+    "lockstep_matchable",
     "make_reward_features",
     "reward_feature_table",
     "reward_features_of",
@@ -305,14 +315,50 @@ class TrajectoryMatchingTrainer(Trainer):
         return MatchingProblem(solver, xi_table, mu_e, batch)
 
     def finish(self, score: nn.Module | None, batch: Batch, mdp: TabularMDP | None) -> FitResult:
-        problem = self.problem(batch, mdp)
-        run = self.last_run = TrajectoryMatchingRun(problem.mu_expert)
-        history: list[dict[str, float]] = []
-        self.start(problem)
-        for t in range(1, self.n_iterations + 1):
-            policy = problem.solver.solve(self.candidate(t, problem))
-            mu = problem.solver.feature_expectations(policy)
-            current = self.update(t, policy, mu, problem)
+        return fit_matching([self], [self.problem(batch, mdp)])[0]
+
+
+def lockstep_matchable(trainer: Trainer) -> bool:
+    """Whether :func:`fit_matching` can run ``trainer`` beside others: a trajectory-matching
+    trainer whose loop (``finish``) and setting (``problem``) are the base class's (its hooks
+    may be anyone's)."""
+    return (
+        isinstance(trainer, TrajectoryMatchingTrainer)
+        and type(trainer).finish is TrajectoryMatchingTrainer.finish
+        and type(trainer).problem is TrajectoryMatchingTrainer.problem
+    )
+
+
+def fit_matching(
+    trainers: Sequence[TrajectoryMatchingTrainer], problems: Sequence[MatchingProblem]
+) -> list[FitResult]:
+    """The loop of :class:`TrajectoryMatchingTrainer`, for ``trainers[i]`` on ``problems[i]``,
+    in lockstep: step ``t`` of every trainer, then step ``t + 1``. Each trainer's hooks see its
+    own problem only; the solves and feature expectations of a step go to
+    :func:`~lfd_torch.solvers.solve_many` and :func:`~lfd_torch.solvers.
+    feature_expectations_many`, which run exact solvers of one model as one batched program.
+    Every result is the one the trainer's own fit gives, bit for bit (``tests/trainers/
+    test_matching_lockstep.py``). The trainers must have the same ``n_iterations``."""
+    if len(trainers) != len(problems):
+        raise ValueError(
+            f"fit_matching needs one problem per trainer: {len(problems)} for {len(trainers)}"
+        )
+    if len({t.n_iterations for t in trainers}) > 1:
+        raise ValueError("fit_matching runs trainers of one n_iterations in lockstep")
+    runs = []
+    for trainer, problem in zip(trainers, problems, strict=True):
+        trainer.last_run = TrajectoryMatchingRun(problem.mu_expert)
+        trainer.start(problem)
+        runs.append(trainer.last_run)
+    solvers = [p.solver for p in problems]
+    histories: list[list[dict[str, float]]] = [[] for _ in trainers]
+    for t in range(1, trainers[0].n_iterations + 1):
+        rewards = [tr.candidate(t, p) for tr, p in zip(trainers, problems, strict=True)]
+        policies = solve_many(solvers, rewards)
+        mus = feature_expectations_many(solvers, policies)
+        for i, (trainer, problem) in enumerate(zip(trainers, problems, strict=True)):
+            policy, mu, run = policies[i], mus[i], runs[i]
+            current = trainer.update(t, policy, mu, problem)
             row = {
                 "step": float(t),
                 "train/feature_gap": float((problem.mu_expert - current).norm()),
@@ -321,27 +367,37 @@ class TrajectoryMatchingTrainer(Trainer):
             run.policies.append(policy)
             run.mus.append(mu)
             run.gaps.append(row["train/feature_gap"])
-            history.append(row)
-            self.logger.scalars({k: v for k, v in row.items() if k != "step"}, t)
-        out = run.outcome = self.outcome(problem)
-        reward = problem.reward(out.theta)
+            histories[i].append(row)
+            trainer.logger.scalars({k: v for k, v in row.items() if k != "step"}, t)
+    outs = [tr.outcome(p) for tr, p in zip(trainers, problems, strict=True)]
+    rewards = [p.reward(out.theta) for p, out in zip(problems, outs, strict=True)]
+    # MMP's output policy: the greedy policy of the reward's Q* (one more solve)
+    greedy = [i for i, out in enumerate(outs) if out.weights is None or out.policies is None]
+    solved = solve_many([solvers[i] for i in greedy], [rewards[i] for i in greedy])
+    final = dict(zip(greedy, solved, strict=True))
+    results = []
+    for i, (problem, out, run) in enumerate(zip(problems, outs, runs, strict=True)):
+        run.outcome = out
         if out.weights is not None and out.policies is not None:
             policy = torch.einsum("n,nsa->sa", out.weights, out.policies)
         else:
-            policy = problem.solver.solve(reward)  # the greedy policy of the reward's Q*
+            policy = final[i]
         metrics = {
             "feature_gap": run.gaps[-1],
             "min_feature_gap": min(run.gaps),
             "solver_calls": float(problem.solver.calls),
         }
-        return FitResult(
-            score=None,
-            policy=policy,
-            reward=reward,
-            metrics=metrics,
-            history=history,
-            # the application scores the per-episode mixture as T_mixture (lfd_torch.train)
-            # MMP: its T is the reward's (re-optimised with the true model); the policy of its
-            # last solve (under the setting's solver: LSPI without the model) is T_solver
-            policy_suffix="_mixture_stationary" if out.weights is not None else "_solver",
+        results.append(
+            FitResult(
+                score=None,
+                policy=policy,
+                reward=rewards[i],
+                metrics=metrics,
+                history=histories[i],
+                # the application scores the per-episode mixture as T_mixture (lfd_torch.train)
+                # MMP: its T is the reward's (re-optimised with the true model); the policy of
+                # its last solve (under the setting's solver: LSPI without the model) is T_solver
+                policy_suffix="_mixture_stationary" if out.weights is not None else "_solver",
+            )
         )
+    return results
