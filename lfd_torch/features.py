@@ -64,7 +64,10 @@ class TabularFeatures(StateFeatures):
     def forward(self, states: Tensor) -> Tensor:
         if states.dtype.is_floating_point:
             raise TypeError("TabularFeatures takes integer state indices, got floating states")
-        return nn.functional.one_hot(states.long(), self.n_states).to(self._anchor)
+        idx = state_index(states, self.n_states)
+        # one_hot(...).to(dtype) without its int64 table: the same 0s and 1s in one pass
+        out = torch.zeros(*idx.shape, self.n_states, dtype=self.dtype, device=self._anchor.device)
+        return out.scatter_(-1, idx.unsqueeze(-1), 1.0)
 
 
 def state_index(states: Tensor, n_states: int) -> Tensor:

@@ -39,8 +39,16 @@ def _worker(tree: str, units: str) -> None:
 
     import lfd_torch
 
-    if not Path(lfd_torch.__file__).resolve().is_relative_to(Path(tree).resolve()):
-        raise SystemExit(f"imported {lfd_torch.__file__}, not the code under {tree}")
+    if (Path(tree) / "trainers" / "__init__.py").exists():
+        # the layout with envs/ and trainers/ at the top: they are lfd_torch.envs and
+        # lfd_torch.trainers of this tree (not those an editable install of another maps)
+        lfd_torch.__path__.insert(1, tree)
+    import lfd_torch.envs
+    import lfd_torch.trainers
+
+    for module in (lfd_torch, lfd_torch.envs, lfd_torch.trainers):
+        if not Path(str(module.__file__)).resolve().is_relative_to(Path(tree).resolve()):
+            raise SystemExit(f"imported {module.__file__}, not the code under {tree}")
     from lfd_torch.experiments.figures import Sweep
     from lfd_torch.experiments.runner import Unit, run_unit
 

@@ -81,6 +81,15 @@ def test_state_action_kronecker_layout() -> None:
     torch.testing.assert_close(every[1, 2], phi(torch.tensor([1]), torch.tensor([2]))[0])
 
 
+def test_tabular_is_torchs_one_hot_at_any_shape() -> None:
+    psi = TabularFeatures(7)
+    states = torch.tensor([[0, 6, 3], [3, 3, 1]])
+    want = torch.nn.functional.one_hot(states, 7).to(torch.float64)
+    assert torch.equal(psi(states), want) and psi(states).dtype == torch.float64
+    assert TabularFeatures(7, dtype=torch.float32)(states).dtype == torch.float32
+    assert psi(torch.zeros(0, dtype=torch.long)).shape == (0, 7)
+
+
 def test_tabular_lookups_refuse_out_of_range_states() -> None:
     """Row lookups must not wrap a negative index around (one_hot refused it too)."""
     from lfd_torch.scores import LinearScore
@@ -89,6 +98,7 @@ def test_tabular_lookups_refuse_out_of_range_states() -> None:
     phi = StateActionFeatures(psi, 2)
     w = torch.zeros(12, dtype=torch.float64)
     for call in (
+        psi,
         lambda s: LinearScore(psi, 2)(s),
         lambda s: phi.contract(s, w),
         lambda s: RBFFeatures(grid(2, 2))(s),

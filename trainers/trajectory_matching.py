@@ -329,6 +329,26 @@ def lockstep_matchable(trainer: Trainer) -> bool:
     )
 
 
+def _share_feature_tables(problems: Sequence[MatchingProblem]) -> None:
+    """Give problems with equal dense ``xi`` tables one tensor (the same values), so that the
+    lockstep solvers see at once that they share it."""
+    shared: list[Tensor] = []
+    for problem in problems:
+        xi = problem.xi_table
+        if not isinstance(xi, Tensor):
+            continue
+        same = next(
+            (t for t in shared if t is xi or (t.shape == xi.shape and torch.equal(t, xi))), None
+        )
+        if same is None:
+            shared.append(xi)
+            continue
+        problem.xi_table = same
+        solver = problem.solver
+        if isinstance(solver, ExactSolver) and solver.xi_table is xi:
+            solver.xi_table = same
+
+
 def fit_matching(
     trainers: Sequence[TrajectoryMatchingTrainer], problems: Sequence[MatchingProblem]
 ) -> list[FitResult]:
@@ -345,6 +365,7 @@ def fit_matching(
         )
     if len({t.n_iterations for t in trainers}) > 1:
         raise ValueError("fit_matching runs trainers of one n_iterations in lockstep")
+    _share_feature_tables(problems)
     runs = []
     for trainer, problem in zip(trainers, problems, strict=True):
         trainer.last_run = TrajectoryMatchingRun(problem.mu_expert)
