@@ -1,16 +1,18 @@
-"""The gradient learners one fit at a time against fit_many, on one sweep unit's H_E grid.
+"""Learners one fit at a time against fit_many, on one sweep unit's H_E grid.
 
-For each figure given, Garnet 0 and data set 0 of ``--preset paper-v1``: Classif, linear RCAL
-(from the Classif fits, as in a sweep) and SCIRL over the six H_E values, once by
-``lfd_torch.train.fit_problem`` per problem and once by ``lfd_torch.train.fit_problems`` (one
-batched program); prints the learner seconds of the six fits each way and the largest T gap.
+For each figure given, Garnet 0 and data set 0 of ``--preset paper-v1``: each learner over the
+six H_E values (default: Classif, linear RCAL from the Classif fits, as in a sweep, and SCIRL),
+once by ``lfd_torch.train.fit_problem`` per problem and once by ``lfd_torch.train.fit_problems``
+(one batched program for the gradient learners, lockstep for Proj, MWAL and MMP); prints the
+learner seconds of the six fits each way and the largest T gap.
 
     python scripts/bench_learners.py 7 8 6
+    python scripts/bench_learners.py 7 9 6 --algorithms Proj MWAL MMP
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
 
 import torch
 
@@ -20,7 +22,7 @@ from lfd_torch.experiments.runner import Unit, unit_config, unit_data
 from lfd_torch.train import Evaluator, fit_problem, fit_problems, garnet_problem
 
 
-def main(figures: list[int]) -> None:
+def main(figures: list[int], algorithms: list[str]) -> None:
     torch.set_num_threads(1)
     for fig in figures:
         sweep, unit = Sweep(figures=(fig,)), Unit(fig, 0, 0)
@@ -33,7 +35,7 @@ def main(figures: list[int]) -> None:
         tiny = unit_config(Sweep(figures=(fig,), steps=2), unit, "Classif", 5)
         fit_problem(tiny, problems[0], evaluator=evaluator)  # warm-up: imports, caches
         n = len(problems)
-        for name in ("Classif", "RCAL-linear", "SCIRL"):
+        for name in algorithms:
             cfgs = [unit_config(sweep, unit, name, h) for h in sweep.h_grid]
             warm: list = [None] * n
             if name == "RCAL-linear":  # the Classif fits it starts from, outside the timing
@@ -54,4 +56,10 @@ def main(figures: list[int]) -> None:
 
 
 if __name__ == "__main__":
-    main([int(a) for a in sys.argv[1:]] or [7, 8, 6])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("figures", nargs="*", type=int, default=[7, 8, 6])
+    parser.add_argument(
+        "--algorithms", nargs="+", default=["Classif", "RCAL-linear", "SCIRL"], metavar="NAME"
+    )
+    args = parser.parse_args()
+    main(args.figures, args.algorithms)
