@@ -17,6 +17,10 @@ per figure and mode the mean seconds per fit, the mean T, and whether T equals t
 
     python scripts/bench_boost.py                       # figures 7 and 6, Garnet 0, 3 H_E
     python scripts/bench_boost.py --figures 7 --garnets 1000 1001 --h 5 50 200 --modes fast
+    python scripts/bench_boost.py --line RCAL+state-only --modes fast reference  # CSI+state-only
+
+``--line`` picks the sweep line whose boosted fit is timed: ``RCAL`` (default) or an RCAL line
+with reward priors, e.g. ``RCAL+state-only``, the RCAL step of ``CSI+state-only``.
 """
 
 from __future__ import annotations
@@ -171,6 +175,7 @@ def main() -> None:
     parser.add_argument("--h", type=int, nargs="+", default=[5, 50, 200], help="H_E values")
     parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--line", default="RCAL", help="RCAL, or RCAL+PRIOR (default RCAL)")
     args = parser.parse_args()
 
     from lfd_torch.data import Batch
@@ -182,7 +187,7 @@ def main() -> None:
     modes = [m for m in args.modes if _available(m)]
     for m in set(args.modes) - set(modes):
         print(f"{m}: not installed, skipped")
-    sweep = Sweep(figures=tuple(args.figures), algorithms=("RCAL",), h_grid=tuple(args.h))
+    sweep = Sweep(figures=tuple(args.figures), algorithms=(args.line,), h_grid=tuple(args.h))
     secs: dict[tuple[int, str], list[float]] = defaultdict(list)
     ts: dict[tuple[int, str], list[float]] = defaultdict(list)
     warm = False
@@ -196,7 +201,7 @@ def main() -> None:
             for h_e in args.h:
                 d_e, d_ne = unit_data(sweep, unit, garnet, h_e)
                 problem = garnet_problem(garnet, d_e, d_ne, sweep.gamma)
-                cfg = unit_config(sweep, unit, "RCAL", h_e)
+                cfg = unit_config(sweep, unit, args.line, h_e)
                 for mode in (["fast"] if not warm else []) + modes:
                     trainer = make_trainer(cfg, problem, RunLogger(None))
                     batch = Batch(
