@@ -363,6 +363,8 @@ def fit_matching(
         raise ValueError(
             f"fit_matching needs one problem per trainer: {len(problems)} for {len(trainers)}"
         )
+    if not trainers:
+        return []
     if len({t.n_iterations for t in trainers}) > 1:
         raise ValueError("fit_matching runs trainers of one n_iterations in lockstep")
     _share_feature_tables(problems)

@@ -58,6 +58,22 @@ def test_solve_each_is_solve_one_by_one(d: int) -> None:
         assert each[i].iterations == one.iterations
 
 
+def test_solve_each_loops_where_it_cannot_batch_and_checks_its_input() -> None:
+    mdp = GARNETS[2].mdp
+    rewards = _rewards(2, 3, seed=5)
+    each = solve_each(mdp, rewards, method="richardson")  # torch sweeps: one problem at a time
+    for i in range(3):
+        assert torch.equal(bits(each[i].q), bits(solve(mdp, rewards[i], method="richardson").q))
+    with pytest.raises(ValueError, match=r"rewards must be \[n, S, A\]"):
+        solve_each(mdp, rewards[0])
+    with pytest.raises(ValueError, match="one entry per reward"):
+        solve_each(mdp, rewards, init=[None])
+    with pytest.raises(ValueError, match=r"init must hold actions in \[0, 5\)"):
+        solve_each(mdp, rewards, init=[None, torch.full((100,), 7), None])
+    with pytest.raises(ValueError, match="one MDP and many rewards"):
+        solve_each(mdp.stack([mdp, mdp]), rewards)
+
+
 @pytest.mark.parametrize("d", [2, 3])
 def test_feature_expectations_each_are_one_by_one(d: int) -> None:
     g = GARNETS[d]
