@@ -50,6 +50,7 @@ __all__ = [
     "LSPISolver",
     "solve_many",
     "feature_expectations_many",
+    "lockstep_groups",
     "mean_feature_expectation",
     "RewardFeatureTable",
     "DENSE_LIMIT",
@@ -360,7 +361,7 @@ def _same_model(a: TabularMDP, b: TabularMDP) -> bool:
     return a is b or all(x is y or (x.shape == y.shape and torch.equal(x, y)) for x, y in pairs)
 
 
-def _lockstep_groups(solvers: Sequence[Solver]) -> list[list[int]]:
+def lockstep_groups(solvers: Sequence[Solver]) -> list[list[int]]:
     """``solvers`` split into groups that :func:`solve_many` runs in lockstep: exact solvers of
     one model (the same kernel and discount) with dense reward feature tables of one shape;
     every other solver alone."""
@@ -393,7 +394,7 @@ def solve_many(solvers: Sequence[Solver], rewards: Sequence[RewardLike]) -> list
             f"solve_many needs one reward per solver: {len(rewards)} for {len(solvers)}"
         )
     out: list[Tensor | None] = [None] * len(solvers)
-    for group in _lockstep_groups(solvers):
+    for group in lockstep_groups(solvers):
         if len(group) == 1:
             out[group[0]] = solvers[group[0]].solve(rewards[group[0]])
             continue
@@ -423,7 +424,7 @@ def feature_expectations_many(
             f"{len(solvers)}"
         )
     out: list[Tensor | None] = [None] * len(solvers)
-    for group in _lockstep_groups(solvers):
+    for group in lockstep_groups(solvers):
         first = solvers[group[0]]
         xi = first.xi_table if isinstance(first, ExactSolver) else None
         tables = [cast(ExactSolver, solvers[i]).xi_table for i in group] if xi is not None else []

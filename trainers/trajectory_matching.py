@@ -40,6 +40,7 @@ from lfd_torch.solvers import (
     RewardFeatureTable,
     Solver,
     feature_expectations_many,
+    lockstep_groups,
     solve_many,
 )
 from lfd_torch.trainers.base import Batch, FitResult, Trainer, TrainerOptions
@@ -368,6 +369,23 @@ def fit_matching(
     if len({t.n_iterations for t in trainers}) > 1:
         raise ValueError("fit_matching runs trainers of one n_iterations in lockstep")
     _share_feature_tables(problems)
+    groups = lockstep_groups([p.solver for p in problems])
+    if len(groups) > 1:
+        # only the solvers of a group batch; the others (LSPI) run their loops one by one,
+        # which keeps each one's data in cache (interleaved, they ran about 5% slower)
+        results: list[FitResult | None] = [None] * len(trainers)
+        for group in groups:
+            fitted = _fit_lockstep([trainers[i] for i in group], [problems[i] for i in group])
+            for i, result in zip(group, fitted, strict=True):
+                results[i] = result
+        return [r for r in results if r is not None]
+    return _fit_lockstep(trainers, problems)
+
+
+def _fit_lockstep(
+    trainers: Sequence[TrajectoryMatchingTrainer], problems: Sequence[MatchingProblem]
+) -> list[FitResult]:
+    """:func:`fit_matching`'s loop over one group of problems, step by step."""
     runs = []
     for trainer, problem in zip(trainers, problems, strict=True):
         trainer.last_run = TrajectoryMatchingRun(problem.mu_expert)
