@@ -1,6 +1,7 @@
 """Time a fixed small piece of the paper protocol for this checkout and an older commit.
 
-Both codes run the same sweep units of ``--preset paper`` (by default figure 7: one Garnet x
+Both codes run the same sweep units of ``--preset paper-v1`` (or ``--preset NAME``, which
+both commits must know; by default figure 7: one Garnet x
 two data sets; figure 6: one Garnet x one data set), one after the other, each in a fresh
 process with one torch thread, as a sweep worker runs them; imports and a warm-up unit are
 left out of the timing (a worker pays them once for thousands of units). The old commit is
@@ -13,6 +14,7 @@ figure 7's, and the workers scale linearly over the cores.
 
     python scripts/bench_protocol.py --baseline f5a3d48
     python scripts/bench_protocol.py --figures 6,7,8,9,10 --json bench.json
+    python scripts/bench_protocol.py --baseline cfda5dd --preset paper --figures 6,7,8,9,10
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ PROTOCOL_FIGURES = (6, 7, 8, 9, 10)
 DEFAULT_UNITS = "7:0:0,7:0:1,6:0:0"
 
 
-def _worker(tree: str, units: str) -> None:
+def _worker(tree: str, units: str, preset: str) -> None:
     """Run in a subprocess: import ``tree``'s lfd_torch, warm up, time each unit."""
     sys.path.insert(0, tree)
     import torch
@@ -49,16 +51,22 @@ def _worker(tree: str, units: str) -> None:
     for module in (lfd_torch, lfd_torch.envs, lfd_torch.trainers):
         if not Path(str(module.__file__)).resolve().is_relative_to(Path(tree).resolve()):
             raise SystemExit(f"imported {module.__file__}, not the code under {tree}")
+    from lfd_torch.experiments import figures
     from lfd_torch.experiments.figures import Sweep
     from lfd_torch.experiments.runner import Unit, run_unit
+
+    presets = getattr(figures, "PRESETS", {"paper-v1": {}})
+    if preset not in presets:
+        raise SystemExit(f"the code under {tree} has no preset {preset!r} ({', '.join(presets)})")
 
     torch.set_num_threads(1)
     todo = [Unit(*map(int, u.split(":"))) for u in units.split(",")]
     # warm-up: every learner of every figure measured, on a tiny setting (imports, caches)
     for figure in sorted({u.figure for u in todo}):
-        tiny = Sweep(figures=(figure,), h_grid=(5,), steps=2, boost_steps=2, solver_iterations=1)
+        small = {"h_grid": (5,), "steps": 2, "boost_steps": 2, "solver_iterations": 1}
+        tiny = Sweep(**{**presets[preset], "figures": (figure,), **small})
         run_unit(tiny, Unit(figure, 0, 0), "warm-up")
-    sweep = Sweep()  # --preset paper
+    sweep = Sweep(**presets[preset])
     out = []
     for unit in todo:
         start = time.perf_counter()
@@ -74,9 +82,9 @@ def _worker(tree: str, units: str) -> None:
     print(json.dumps(out))
 
 
-def _run(tree: Path, units: str) -> list[dict]:
+def _run(tree: Path, units: str, preset: str) -> list[dict]:
     done = subprocess.run(
-        [sys.executable, __file__, "--worker", str(tree), "--units", units],
+        [sys.executable, __file__, "--worker", str(tree), "--units", units, "--preset", preset],
         capture_output=True,
         text=True,
         cwd=tree,
@@ -113,6 +121,9 @@ def main() -> None:
         default=None,
         help="instead of --units: one unit (Garnet 0, data set 0) of each of these figures",
     )
+    parser.add_argument(
+        "--preset", default="paper-v1", help="the sweep preset of the units (default paper-v1)"
+    )
     parser.add_argument("--cores", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--json", default=None, help="also write the measurements here")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -121,7 +132,7 @@ def main() -> None:
     if args.figures:
         units = ",".join(f"{int(f)}:0:0" for f in args.figures.split(","))
     if args.worker:
-        _worker(args.worker, units)
+        _worker(args.worker, units, args.preset)
         return
     if "6" not in {u.split(":")[0] for u in units.split(",")}:
         print("note: no figure 6 unit: the projection takes figure 6 at figure 7's cost")
@@ -133,13 +144,13 @@ def main() -> None:
             capture_output=True,
         )
         try:
-            old = _run(old_tree, units)
+            old = _run(old_tree, units, args.preset)
         finally:
             subprocess.run(
                 ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(old_tree)],
                 capture_output=True,
             )
-    new = _run(ROOT, units)
+    new = _run(ROOT, units, args.preset)
     old_fig, new_fig = _per_figure(old), _per_figure(new)
     print(f"{'figure':>6} {'baseline s/unit':>16} {'this s/unit':>12} {'speed-up':>9}")
     for f in sorted(old_fig):
