@@ -55,7 +55,9 @@ def _worker(tree: str, units: str, preset: str) -> None:
     from lfd_torch.experiments.figures import Sweep
     from lfd_torch.experiments.runner import Unit, run_unit
 
-    presets = getattr(figures, "PRESETS", {"paper-v1": {}})
+    presets = dict(getattr(figures, "PRESETS", {}))
+    # older commits name no paper-v1: their defaults are it (they called it "paper")
+    presets.setdefault("paper-v1", {})
     if preset not in presets:
         raise SystemExit(f"the code under {tree} has no preset {preset!r} ({', '.join(presets)})")
 

@@ -47,6 +47,7 @@ from lfd_torch.trainers.mmp import MMPTrainer, expert_loss_table
 from lfd_torch.trainers.mwal import MWALTrainer
 from lfd_torch.trainers.proj import ProjTrainer
 from lfd_torch.trainers.trajectory_matching import (
+    MatchingProblem,
     TrajectoryMatchingTrainer,
     expert_feature_expectations,
     make_reward_features,
@@ -233,6 +234,47 @@ def test_mwal_follows_syed_schapire_algorithm_1() -> None:
         atol=1e-12,
         rtol=0,
     )
+
+
+def _mwal_at(mu_e: Tensor, gamma: float = 0.9) -> tuple[MWALTrainer, MatchingProblem]:
+    """MWAL started on a stand-in problem with k = 4 reward features in [0, 1]."""
+    gen = torch.Generator().manual_seed(0)
+    xi = torch.rand(6, 2, 4, generator=gen, dtype=torch.float64)
+    none = torch.zeros(0, dtype=torch.long)
+    empty = Transitions(none, none, none, none, none)
+    problem = MatchingProblem(None, xi, mu_e, Batch(empty, empty, 2, gamma, 6))  # type: ignore[arg-type]
+    trainer = MWALTrainer(features=TabularFeatures(6), n_iterations=4)
+    trainer.start(problem)
+    return trainer, problem
+
+
+def test_mwal_keeps_finite_weights_when_an_estimate_blows_up() -> None:
+    """A sampled mu far outside [0, 1/(1 - gamma)] (LSTD-mu off policy): beta^G over- and
+    underflows, the weights go on in log space, the same update, and stay a distribution."""
+    mu_e = torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=torch.float64)
+    trainer, problem = _mwal_at(mu_e)
+    trainer.candidate(1, problem)
+    ok = torch.tensor([1.5, 2.0, 2.5, 4.0], dtype=torch.float64)
+    trainer.update(1, torch.empty(0), ok, problem)
+    g = ((1 - 0.9) * (ok - mu_e) + 2) / 4
+    assert trainer.log_w is None  # in range: the product form, as Syed & Schapire write it
+    assert torch.equal(trainer.big_w, torch.ones(4, dtype=torch.float64) * trainer.beta**g)
+    w_before = trainer.big_w.clone()
+    trainer.candidate(2, problem)
+    wild = torch.tensor([-2.5e5, 2.0, 1e5, 4.0], dtype=torch.float64)  # G ~ -6250 .. 2500
+    trainer.update(2, torch.empty(0), wild, problem)
+    g2 = ((1 - 0.9) * (wild - mu_e) + 2) / 4
+    assert not torch.isfinite(w_before * trainer.beta**g2).all()  # the product overflows
+    assert trainer.log_w is not None
+    torch.testing.assert_close(trainer.log_w, torch.log(w_before) + g2 * np.log(trainer.beta))
+    reward = trainer.candidate(3, problem)
+    w3 = trainer.ws[-1]
+    assert torch.isfinite(w3).all() and torch.isfinite(reward).all()
+    assert float(w3.sum()) == pytest.approx(1.0)
+    # the feature the learner fell furthest short of the expert on takes all the weight
+    assert torch.equal(w3, torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=torch.float64))
+    with pytest.raises(FloatingPointError, match="LSTD-mu diverged"):
+        trainer.update(3, torch.empty(0), torch.full((4,), float("nan")), problem)
 
 
 def test_mwal_refuses_features_outside_unit_interval() -> None:
