@@ -1,0 +1,86 @@
+"""``scripts/sweep_parts.py``: a sweep saved as Garnet-block parts and resumed from them."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+from lfd_torch.experiments import Sweep
+from lfd_torch.experiments.runner import run_sweep
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("sweep_parts", ROOT / "scripts/sweep_parts.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _rows(path: Path) -> dict:
+    out = {}
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        r.pop("seconds")
+        out[(r["figure"], r["garnet"], r["dataset"], r["algo"], r["H_E"])] = r
+    return out
+
+
+SWEEP = Sweep(
+    figures=(7,),
+    algorithms=("Classif", "SCIRL"),
+    h_grid=(5,),
+    n_garnets=3,
+    n_datasets=2,
+    steps=10,
+    boost_steps=3,
+    shared_data=True,
+)
+
+
+@pytest.mark.integration
+def test_parts_resume_a_sweep_to_the_numbers_of_a_fresh_one(tmp_path: Path) -> None:
+    script = _script()
+    run = tmp_path / "run"
+    store = run_sweep(SWEEP, run, workers=1, progress=False)
+    # cut the last unit (Garnet 2, data set 1): its block is not complete
+    lines = store.path.read_text().splitlines(keepends=True)
+    store.path.write_text("".join(lines[:-2]))
+    parts = tmp_path / "parts"
+    assert script.save(run, parts, block=2) == ["fig7-g000-001.jsonl.gz"]
+    assert script.save(run, parts, block=2) == []  # written once
+    first = (parts / "fig7-g000-001.jsonl.gz").read_bytes()
+    run_sweep(SWEEP, run, workers=1, progress=False)  # completes Garnet 2
+    assert script.save(run, parts, block=2) == ["fig7-g002-002.jsonl.gz"]
+    assert (parts / "fig7-g000-001.jsonl.gz").read_bytes() == first
+
+    # another machine: the parts restored, the sweep resumes with nothing left to run
+    other = tmp_path / "other"
+    assert script.restore(parts, other) == 6
+    assert script.restore(parts, other) == 0
+    resumed = run_sweep(SWEEP, other, workers=1, progress=False)
+    assert _rows(resumed.path) == _rows(store.path)
+    # a part of Garnets 0-1 only: the runner computes Garnet 2 to the same numbers
+    (parts / "fig7-g002-002.jsonl.gz").unlink()
+    partial = tmp_path / "partial"
+    assert script.restore(parts, partial) == 4
+    assert _rows(run_sweep(SWEEP, partial, workers=1, progress=False).path) == _rows(store.path)
+
+
+def test_another_sweeps_folder_is_refused_with_one_line(tmp_path: Path, capsys) -> None:
+    script = _script()
+    for name, sweep in (("a", SWEEP), ("b", Sweep(**{**SWEEP.to_json(), "steps": 11}))):
+        (tmp_path / name).mkdir()
+        meta = {"hash": sweep.config_hash(), "sweep": sweep.to_json(), "commits": []}
+        (tmp_path / name / "sweep.json").write_text(json.dumps(meta))
+    assert script.main(["restore", str(tmp_path / "a"), str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "another sweep" in err
+    assert script.main(["save", str(tmp_path / "a"), str(tmp_path / "p"), "--block", "0"]) == 2
+    assert "--block" in capsys.readouterr().err
+    assert script.main(["save", str(tmp_path / "none"), str(tmp_path / "p")]) == 2
+    assert not (tmp_path / "p").exists()
