@@ -43,19 +43,22 @@ def _meta(folder: Path) -> dict[str, Any]:
 
 
 def _merge_meta(into: Path, meta: dict[str, Any]) -> None:
-    """Write ``meta`` as ``into/sweep.json``, keeping the code versions both list."""
+    """Write ``meta`` as ``into/sweep.json``, keeping the code and library versions that either
+    lists (``commits``, ``libraries``)."""
     path = into / SWEEP_FILE
-    commits = list(meta.get("commits", []))
+    merged = dict(meta)
     if path.exists():
         old = _meta(into)
         if old["hash"] != meta["hash"]:
             raise ValueError(
                 f"{into} holds sweep {old['hash']}, the source {meta['hash']}: another sweep"
             )
-        commits = list(old.get("commits", [])) + [
-            c for c in commits if c not in old.get("commits", [])
-        ]
-    atomic_write_text(path, json.dumps({**meta, "commits": commits}, indent=2))
+        merged = {**old, **meta}
+        for key in ("commits", "libraries"):
+            both = list(old.get(key, []))
+            both += [v for v in meta.get(key, []) if v not in both]
+            merged[key] = both
+    atomic_write_text(path, json.dumps(merged, indent=2))
 
 
 def _units(records: list[dict[str, Any]]) -> dict[Key, list[dict[str, Any]]]:

@@ -387,6 +387,25 @@ def _builds_on(cfg: Any) -> str | None:
     return None
 
 
+# the libraries whose versions can move a sweep's numbers: scikit-learn's tree builder breaks
+# ties differently from one release to the next (boosted RCAL's T on a figure 7 unit differs
+# between 1.8.0 and 1.9.0), and numpy, scipy and torch round their reductions their own way
+NUMERIC_LIBRARIES = ("numpy", "scipy", "scikit-learn", "torch")
+
+
+def library_versions() -> dict[str, str]:
+    """The installed versions of :data:`NUMERIC_LIBRARIES` (``"absent"`` for one that is not)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in NUMERIC_LIBRARIES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
 def code_version() -> str:
     """The git commit of this checkout (``+dirty`` with uncommitted changes to tracked files),
     or the package version outside a git checkout."""
@@ -476,6 +495,10 @@ def sweep_lock(out: Path) -> Iterator[Path]:
         os.close(fd)
 
 
+def _versions(libraries: dict[str, str]) -> str:
+    return " ".join(f"{k} {v}" for k, v in sorted(libraries.items()))
+
+
 class ResultStore:
     """``results.jsonl`` + ``sweep.json`` in one directory.
 
@@ -530,9 +553,29 @@ class ResultStore:
             )
         if here not in commits:
             commits.append(here)
+        # and the library versions that write them (sweeps written before this have none)
+        libraries = [] if force else list(old.get("libraries", []))
+        now = library_versions()
+        if libraries and now not in libraries:
+            print(
+                f"warning: {out} holds records made with {_versions(libraries[-1])}; this is "
+                f"{_versions(now)}. Boosted RCAL's trees (and the last digits of other numbers) "
+                "may differ; install the versions of the records to resume them unchanged",
+                file=sys.stderr,
+            )
+        if now not in libraries:
+            libraries.append(now)
         atomic_write_text(
             meta,
-            json.dumps({"hash": self.hash, "sweep": sweep.to_json(), "commits": commits}, indent=2),
+            json.dumps(
+                {
+                    "hash": self.hash,
+                    "sweep": sweep.to_json(),
+                    "commits": commits,
+                    "libraries": libraries,
+                },
+                indent=2,
+            ),
         )
         self.done = self._recover(records, rewrite)
 

@@ -516,3 +516,29 @@ def test_a_transfer_sweep_runs_garnet_by_garnet_through_its_figures() -> None:
     plain = [u.key for u in units_of(Sweep(**base))]
     assert plain == [(f, p, q) for f in (7, 8) for p in (0, 1) for q in (0, 1)]
     assert Unit(7, 0, 0).key == (7, 0, 0)
+
+
+def test_a_resumed_sweep_records_its_library_versions_and_warns_when_they_changed(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """sweep.json lists the numpy, scipy, scikit-learn and torch versions that wrote the
+    records (scikit-learn's releases break tree ties differently); a change is said."""
+    from importlib.metadata import version
+
+    from lfd_torch.experiments.runner import ResultStore
+
+    ResultStore(tmp_path, TINY)
+    meta = json.loads((tmp_path / "sweep.json").read_text())
+    assert meta["libraries"] == [
+        {n: version(n) for n in ("numpy", "scipy", "scikit-learn", "torch")}
+    ]
+    ResultStore(tmp_path, TINY)
+    assert "warning" not in capsys.readouterr().err
+    old = {**meta["libraries"][0], "scikit-learn": "1.8.0"}
+    meta["libraries"] = [old]
+    (tmp_path / "sweep.json").write_text(json.dumps(meta))
+    ResultStore(tmp_path, TINY)
+    err = capsys.readouterr().err
+    assert "scikit-learn 1.8.0" in err and f"scikit-learn {version('scikit-learn')}" in err
+    assert json.loads((tmp_path / "sweep.json").read_text())["libraries"][0] == old
+    assert len(json.loads((tmp_path / "sweep.json").read_text())["libraries"]) == 2

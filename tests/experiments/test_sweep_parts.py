@@ -62,6 +62,9 @@ def test_parts_resume_a_sweep_to_the_numbers_of_a_fresh_one(tmp_path: Path) -> N
     other = tmp_path / "other"
     assert script.restore(parts, other) == 6
     assert script.restore(parts, other) == 0
+    for folder in (parts, other):  # the versions that made the records travel with them
+        meta = json.loads((folder / "sweep.json").read_text())
+        assert meta["libraries"] == json.loads((run / "sweep.json").read_text())["libraries"]
     resumed = run_sweep(SWEEP, other, workers=1, progress=False)
     assert _rows(resumed.path) == _rows(store.path)
     # a part of Garnets 0-1 only: the runner computes Garnet 2 to the same numbers
