@@ -9,6 +9,12 @@ described by the experiments flags that follow, so that it does not run them aga
         --preset paper --figure all --out runs/bridging-paper
     python -m lfd_torch.experiments --preset paper --figure all --out runs/bridging-paper
 
+The copied records are the target's numbers only where the code and library versions that made
+them give the same numbers as the target's: check a unit of the source with
+``scripts/check_records.py`` first (the committed transfer run's boosted lines are not
+reproduced under scikit-learn 1.9.1). A source whose ``sweep.json`` names no library versions,
+or others than this environment's, is imported with a warning that says so.
+
 The two sweeps must agree on everything but their figures (the source's a subset of the
 target's) and ``transfer``; the copied records lose the transfer scores, take the target's hash,
 and the target's ``sweep.json`` lists the source's code versions. Units the target already
@@ -26,7 +32,13 @@ from lfd_torch.atomic import atomic_write_text
 from lfd_torch.experiments.__main__ import build_parser, sweep_from_args
 from lfd_torch.experiments.aggregate import TRANSFER_STATS
 from lfd_torch.experiments.figures import Sweep
-from lfd_torch.experiments.runner import RESULTS, SWEEP_FILE, ResultStore, sweep_lock
+from lfd_torch.experiments.runner import (
+    RESULTS,
+    SWEEP_FILE,
+    ResultStore,
+    library_versions,
+    sweep_lock,
+)
 
 # the sweep fields that may differ between the two (the rest make the numbers)
 FREE = ("figures", "transfer")
@@ -44,6 +56,17 @@ def import_records(src: Path, out: Path, target: Sweep) -> int:
     if differ:
         raise ValueError(
             f"{src} is another protocol: it differs from the target in {', '.join(differ)}"
+        )
+    libraries = meta.get("libraries") or []
+    if library_versions() not in libraries:
+        made = "; ".join(
+            " ".join(f"{k} {v}" for k, v in sorted(libs.items())) for libs in libraries
+        )
+        print(
+            f"warning: {src}'s records were made with "
+            f"{made or 'library versions its sweep.json does not name'}, not this "
+            "environment's: run scripts/check_records.py on a unit of it before relying on them",
+            file=sys.stderr,
         )
     if not set(source.figures) <= set(target.figures):
         raise ValueError(

@@ -44,13 +44,17 @@ BASE = {
 
 
 @pytest.mark.integration
-def test_imported_units_are_the_ones_the_target_would_compute(tmp_path: Path) -> None:
+def test_imported_units_are_the_ones_the_target_would_compute(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     script = _script()
     src = tmp_path / "transfer"
     run_sweep(Sweep(figures=(7, 8), transfer=True, **BASE), src, workers=1, progress=False)
     before = (src / "sweep.json").read_bytes(), (src / "results.jsonl").read_bytes()
     target = Sweep(figures=(7, 8, 9), **BASE)
+    capsys.readouterr()
     assert script.import_records(src, tmp_path / "paper", target) == 4  # figures 7, 8 x 2
+    assert "warning" not in capsys.readouterr().err  # made with this environment's versions
     assert ((src / "sweep.json").read_bytes(), (src / "results.jsonl").read_bytes()) == before
     assert script.import_records(src, tmp_path / "paper", target) == 0  # already there
     store = run_sweep(target, tmp_path / "paper", workers=1, progress=False)  # figure 9 only
@@ -75,3 +79,19 @@ def test_another_protocol_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="not all among the target's"):
         script.import_records(src, tmp_path / "paper", Sweep(figures=(8,), **BASE))
     assert not (tmp_path / "paper").exists()
+
+
+@pytest.mark.integration
+def test_records_of_unknown_library_versions_are_imported_with_a_warning(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    script = _script()
+    src = tmp_path / "transfer"
+    run_sweep(Sweep(figures=(7,), transfer=True, **BASE), src, workers=1, progress=False)
+    meta = json.loads((src / "sweep.json").read_text())
+    del meta["libraries"]  # as sweeps written before the versions were recorded
+    (src / "sweep.json").write_text(json.dumps(meta))
+    capsys.readouterr()
+    assert script.import_records(src, tmp_path / "paper", Sweep(figures=(7,), **BASE)) == 2
+    err = capsys.readouterr().err
+    assert "does not name" in err and "check_records" in err
