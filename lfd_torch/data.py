@@ -429,6 +429,11 @@ def _to_tensor(name: str, x: Any) -> Tensor:
             f"{name} is an object array; store plain numeric arrays (object arrays mean ragged "
             "or pickled data, which lfd_torch never loads)"
         )
+    if name in FLAG_FIELDS and kind != "b":  # refused in the file's own dtype, not int64
+        raise DataError(
+            f"{name} must be a bool flag per transition, got {arr.dtype}; convert 0/1 values "
+            "with .astype(bool) (numpy) or .bool() (torch)"
+        )
     if kind in "iu":
         if kind == "u" and arr.size and int(arr.max()) > np.iinfo(np.int64).max:
             raise DataError(f"{name} holds values too large for int64; they cannot be indices")

@@ -194,13 +194,18 @@ def _garnet_problem(cfg: TrainConfig) -> Problem:
             horizon=cfg.expert_horizon,
             rng=rng,
         )
-    nonexpert = sample_mdp(
-        garnet.mdp,
-        uniform_policy(garnet.n_states, garnet.n_actions),
-        n_trajectories=cfg.nonexpert_trajectories,
-        horizon=cfg.nonexpert_horizon,
-        rng=rng,
-    )
+    if cfg.nonexpert_demos is not None:  # D_NE from a file, as on an --env
+        nonexpert = load_demos(
+            cfg.nonexpert_demos, garnet.n_states, garnet.n_actions, flag="--nonexpert-demos"
+        )
+    else:
+        nonexpert = sample_mdp(
+            garnet.mdp,
+            uniform_policy(garnet.n_states, garnet.n_actions),
+            n_trajectories=cfg.nonexpert_trajectories,
+            horizon=cfg.nonexpert_horizon,
+            rng=rng,
+        )
     return garnet_problem(garnet, expert, nonexpert, cfg.gamma)
 
 
@@ -766,12 +771,16 @@ def _scored(
         )
     if problem.mdp is None and problem.env is not None and result.score is not None:
         score = result.score
+        # the data hold Discrete observations and actions shifted to [0, n) (sample_env); the
+        # env takes and gives them from its spaces' start
+        action_start = int(problem.env.action_space.start)
+        obs_start = int(problem.env.observation_space.start) if problem.n_states is not None else 0
 
         def act(obs: Any) -> int:
             x = torch.as_tensor(np.asarray(obs)).reshape(1, -1)
-            x = x.reshape(1) if problem.n_states is not None else x.double()
+            x = x.reshape(1) - obs_start if problem.n_states is not None else x.double()
             with torch.no_grad():
-                return int(score(x).argmax(-1))
+                return int(score(x).argmax(-1)) + action_start
 
         scored, returns = score_policy(cfg, problem, act)
         metrics.update(scored, eval_returns=returns.tolist())
@@ -945,6 +954,14 @@ def check_config(cfg: TrainConfig) -> None:
         raise UsageError(f"--lam {cfg.lam}: must be >= 0")
     if cfg.lr is not None and cfg.lr <= 0:
         raise UsageError(f"--lr {cfg.lr}: must be > 0")
+    if cfg.lr is not None and cfg.lr > 1e6:
+        raise UsageError(f"--lr {cfg.lr}: too large for a step size (at most 1e6)")
+    if cfg.seed < 0:
+        raise UsageError(f"--seed {cfg.seed}: must be >= 0 (numpy takes no negative seeds)")
+    if cfg.eval_seed is not None and cfg.eval_seed < 0:
+        raise UsageError(
+            f"--eval-seed {cfg.eval_seed}: must be >= 0 (the first reset seed of the evaluation)"
+        )
     if cfg.threads < 0:
         raise UsageError(f"--threads {cfg.threads}: must be >= 0 (0: torch's default)")
     if cfg.patience is not None and cfg.patience < 1:
@@ -1071,6 +1088,8 @@ def _run(cfg: TrainConfig) -> dict[str, Any]:
     if out.exists() and not (cfg.force and out.is_dir()):
         raise UsageError(f"--out {out}: already exists; choose another directory or pass --force")
     problem = make_problem(cfg)  # bad data is refused before anything is written
+    # the parents this run makes, innermost first: a failed run removes them again
+    made = [p for p in (out.parent, *out.parent.parents) if not p.exists()]
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     umask = os.umask(0)
@@ -1112,6 +1131,11 @@ def _run(cfg: TrainConfig) -> dict[str, Any]:
     except BaseException:
         logger.close()  # its writer thread must not write into the directory being removed
         shutil.rmtree(tmp, ignore_errors=True)
+        for parent in made:
+            try:
+                parent.rmdir()
+            except OSError:  # not empty: something else lives there now
+                break
         raise
     metrics["out"] = str(out)
     return metrics
@@ -1124,6 +1148,8 @@ def summary_line(cfg: TrainConfig, metrics: dict[str, Any]) -> str:
         parts.append(f"T={metrics['T']:.4f}")
     if "return_mean" in metrics:
         parts.append(f"return={metrics['return_mean']:.3f}±{metrics['return_std']:.3f}")
+    if "normalized_score" in metrics:
+        parts.append(f"normalized_score={metrics['normalized_score']:.3f}")
     if "reward_return_mean" in metrics:
         m, s = metrics["reward_return_mean"], metrics["reward_return_std"]
         parts.append(f"reward re-optimised: return={m:.3f}±{s:.3f}")

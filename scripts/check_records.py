@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -31,7 +32,7 @@ def _sweep(meta: dict) -> Sweep:
         raw[name] = tuple(raw[name])
     sweep = Sweep(**raw)
     if sweep.config_hash() != meta["hash"]:
-        raise SystemExit(
+        raise ValueError(
             f"sweep.json's hash {meta['hash']} is not its sweep's {sweep.config_hash()}"
         )
     return sweep
@@ -41,6 +42,8 @@ def _same(stored: object, now: object, tol: float) -> bool:
     """Equal, or (with ``tol``) two floats within ``tol`` of each other."""
     if stored == now:
         return True
+    if isinstance(stored, float) and isinstance(now, float) and math.isnan(stored):
+        return math.isnan(now)  # a NaN recomputed is the same NaN
     numbers = (float, int)
     if tol > 0 and isinstance(stored, numbers) and isinstance(now, numbers):
         return abs(float(stored) - float(now)) <= tol
@@ -77,13 +80,16 @@ def main() -> int:
             file=sys.stderr,
         )
         return 2
-    meta = json.loads((args.out / SWEEP_FILE).read_text())
-    sweep = _sweep(meta)
     path = records_file(args.out, RESULTS)
-    if not path.exists():
-        print(f"{path}: no records there (nor {path.name}.gz)", file=sys.stderr)
+    try:
+        meta = json.loads((args.out / SWEEP_FILE).read_text())
+        sweep = _sweep(meta)
+        if not path.exists():
+            raise ValueError(f"{path}: no records there (nor {path.name}.gz)")
+        stored = load_records(path)
+    except (ValueError, KeyError, TypeError) as err:  # bad input, not a difference: exit 2
+        print(f"check_records: {args.out}: {err}", file=sys.stderr)
         return 2
-    stored = load_records(path)
     status = 0
     for fig, p, q in units:
         old = [r for r in stored if (r["figure"], r["garnet"], r["dataset"]) == (fig, p, q)]

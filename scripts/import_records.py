@@ -12,7 +12,7 @@ described by the experiments flags that follow, so that it does not run them aga
 The copied records are the target's numbers only where the code and library versions that made
 them give the same numbers as the target's: check a unit of the source with
 ``scripts/check_records.py`` first (the committed transfer run's boosted lines are not
-reproduced under scikit-learn 1.9.1). A source whose ``sweep.json`` names no library versions,
+reproduced on another CPU). A source whose ``sweep.json`` names no library versions and CPU,
 or others than this environment's, is imported with a warning that says so.
 
 The two sweeps must agree on everything but their figures (the source's a subset of the
@@ -30,13 +30,15 @@ from pathlib import Path
 
 from lfd_torch.atomic import atomic_write_text
 from lfd_torch.experiments.__main__ import build_parser, sweep_from_args
-from lfd_torch.experiments.aggregate import TRANSFER_STATS
+from lfd_torch.experiments.aggregate import TRANSFER_STATS, load_records, records_file
 from lfd_torch.experiments.figures import Sweep
 from lfd_torch.experiments.runner import (
     RESULTS,
     SWEEP_FILE,
     ResultStore,
-    library_versions,
+    SweepLocked,
+    SweepMismatch,
+    numeric_environment,
     sweep_lock,
 )
 
@@ -47,6 +49,8 @@ FREE = ("figures", "transfer")
 def import_records(src: Path, out: Path, target: Sweep) -> int:
     """Copy ``src``'s complete units into the sweep ``target`` at ``out``; the number of units
     copied. ``ValueError`` (one line) when the sweeps could give different numbers."""
+    if not (src / SWEEP_FILE).is_file():
+        raise ValueError(f"{src / SWEEP_FILE} does not exist: not a sweep folder")
     meta = json.loads((src / SWEEP_FILE).read_text())
     source = Sweep(**{k: tuple(v) if isinstance(v, list) else v for k, v in meta["sweep"].items()})
     if source.config_hash() != meta["hash"]:
@@ -57,14 +61,12 @@ def import_records(src: Path, out: Path, target: Sweep) -> int:
         raise ValueError(
             f"{src} is another protocol: it differs from the target in {', '.join(differ)}"
         )
-    libraries = meta.get("libraries") or []
-    if library_versions() not in libraries:
-        made = "; ".join(
-            " ".join(f"{k} {v}" for k, v in sorted(libs.items())) for libs in libraries
-        )
+    environments = meta.get("environments") or []
+    if numeric_environment() not in environments:
+        made = "; ".join(", ".join(f"{k} {v}" for k, v in e.items()) for e in environments)
         print(
             f"warning: {src}'s records were made with "
-            f"{made or 'library versions its sweep.json does not name'}, not this "
+            f"{made or 'library versions and a CPU its sweep.json does not name'}, not this "
             "environment's: run scripts/check_records.py on a unit of it before relying on them",
             file=sys.stderr,
         )
@@ -74,7 +76,15 @@ def import_records(src: Path, out: Path, target: Sweep) -> int:
             f"{list(target.figures)}"
         )
     # the source's complete units, read without writing to it (it may be running, or read-only)
-    records = [json.loads(line) for line in (src / RESULTS).read_text().splitlines() if line]
+    path = records_file(src, RESULTS)  # a committed folder keeps them gzipped
+    if not path.exists():
+        raise ValueError(f"{path} does not exist: the source holds no records")
+    records = load_records(path)  # a running source's cut last line is left out
+    for r in records:
+        if r.get("config_hash") != meta["hash"]:
+            raise ValueError(
+                f"{path}: a record of sweep {r.get('config_hash')}, not {meta['hash']}"
+            )
     by_unit: dict[tuple[int, int, int], list[dict]] = {}
     for r in records:
         by_unit.setdefault((r["figure"], r["garnet"], r["dataset"]), []).append(r)
@@ -82,6 +92,15 @@ def import_records(src: Path, out: Path, target: Sweep) -> int:
     complete = {k for k, rs in by_unit.items() if len(rs) == per_unit}
     with sweep_lock(out):
         store = ResultStore(out, target)
+        # what made the copied records goes into sweep.json before them: an import cut short
+        # leaves no record without its provenance
+        here = json.loads((out / SWEEP_FILE).read_text())
+        merged = {**here}
+        for key in ("commits", "environments"):
+            both = list(meta.get(key, []))
+            both += [v for v in here.get(key, []) if v not in both]
+            merged[key] = both
+        atomic_write_text(out / SWEEP_FILE, json.dumps(merged, indent=2))
         copied = 0
         for key in sorted(complete - store.done):
             unit = by_unit[key]
@@ -91,9 +110,6 @@ def import_records(src: Path, out: Path, target: Sweep) -> int:
                 r["config_hash"] = store.hash
             store.append(unit)
             copied += 1
-        here = json.loads((out / SWEEP_FILE).read_text())
-        commits = list(dict.fromkeys([*meta.get("commits", []), *here.get("commits", [])]))
-        atomic_write_text(out / SWEEP_FILE, json.dumps({**here, "commits": commits}, indent=2))
     return copied
 
 
@@ -107,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         n = import_records(args.src, Path(flags.out), sweep_from_args(flags))
-    except ValueError as err:
+    except (ValueError, OSError, SweepLocked, SweepMismatch) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"{n} units copied from {args.src} to {flags.out}")

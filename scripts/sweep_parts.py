@@ -44,7 +44,7 @@ def _meta(folder: Path) -> dict[str, Any]:
 
 def _merge_meta(into: Path, meta: dict[str, Any]) -> None:
     """Write ``meta`` as ``into/sweep.json``, keeping the code and library versions that either
-    lists (``commits``, ``libraries``)."""
+    lists (``commits``, ``environments``)."""
     path = into / SWEEP_FILE
     merged = dict(meta)
     if path.exists():
@@ -54,11 +54,20 @@ def _merge_meta(into: Path, meta: dict[str, Any]) -> None:
                 f"{into} holds sweep {old['hash']}, the source {meta['hash']}: another sweep"
             )
         merged = {**old, **meta}
-        for key in ("commits", "libraries"):
+        for key in ("commits", "environments"):
             both = list(old.get(key, []))
             both += [v for v in meta.get(key, []) if v not in both]
             merged[key] = both
     atomic_write_text(path, json.dumps(merged, indent=2))
+
+
+def _check_hashes(records: list[dict[str, Any]], expected: str, where: Path) -> None:
+    for r in records:
+        if r.get("config_hash") != expected:
+            raise ValueError(
+                f"{where}: a record of sweep {r.get('config_hash')}, not {expected}: "
+                "another sweep's records"
+            )
 
 
 def _units(records: list[dict[str, Any]]) -> dict[Key, list[dict[str, Any]]]:
@@ -82,9 +91,7 @@ def save(run: Path, parts: Path, block: int) -> list[str]:
     meta = _meta(run)
     path = records_file(run, RESULTS)
     records = load_records(path) if path.exists() else []
-    for r in records:
-        if r.get("config_hash", meta["hash"]) != meta["hash"]:
-            raise ValueError(f"{path}: a record of sweep {r['config_hash']}, not {meta['hash']}")
+    _check_hashes(records, meta["hash"], path)
     parts.mkdir(parents=True, exist_ok=True)
     _merge_meta(parts, meta)
     by = _units(records)
@@ -95,13 +102,20 @@ def save(run: Path, parts: Path, block: int) -> list[str]:
         for lo in range(0, n_garnets, block):
             hi = min(lo + block, n_garnets)
             name = part_name(figure, lo, hi)
-            if (parts / name).exists():
-                continue
             keys = [(figure, g, q) for g in range(lo, hi) for q in range(n_datasets)]
             if not all(len(by.get(k, ())) == per_unit for k in keys):
                 continue
             text = "".join(json.dumps(r) + "\n" for k in keys for r in by[k])
-            atomic_write_bytes(parts / name, gzip.compress(text.encode(), mtime=0))
+            blob = gzip.compress(text.encode(), mtime=0)
+            if (parts / name).exists():  # written once; the run must still hold the same
+                if (parts / name).read_bytes() != blob:
+                    raise ValueError(
+                        f"{parts / name} differs from {path}'s records of those units: the "
+                        "run was recomputed (or the part damaged); check both with "
+                        "scripts/check_records.py"
+                    )
+                continue
+            atomic_write_bytes(parts / name, blob)
             written.append(name)
     return written
 
@@ -110,24 +124,33 @@ def restore(parts: Path, run: Path) -> int:
     """Add the units of ``parts`` that ``run`` lacks to ``run``'s records; how many."""
     meta = _meta(parts)
     per_unit = _per_unit(meta)
+    # every part read and checked before anything is written
+    units: dict[Key, list[dict[str, Any]]] = {}
+    for part in sorted(parts.glob("fig*-g*-*.jsonl.gz")):
+        records = load_records(part)
+        _check_hashes(records, meta["hash"], part)
+        for k, rs in _units(records).items():
+            if len(rs) != per_unit:
+                raise ValueError(f"{part}: unit {k} has {len(rs)} records, not {per_unit}")
+            units.setdefault(k, rs)
     run.mkdir(parents=True, exist_ok=True)
     with sweep_lock(run):
-        _merge_meta(run, meta)
         path = run / RESULTS
+        if (run / SWEEP_FILE).exists() and _meta(run)["hash"] != meta["hash"]:
+            raise ValueError(
+                f"{run} holds sweep {_meta(run)['hash']}, the parts {meta['hash']}: another sweep"
+            )
         have = _units(load_records(path)) if path.exists() else {}
+        _check_hashes([r for rs in have.values() for r in rs], meta["hash"], path)
+        _merge_meta(run, meta)
         done = {k for k, rs in have.items() if len(rs) == per_unit}
         added: list[dict[str, Any]] = []
         n = 0
-        for part in sorted(parts.glob("fig*-g*-*.jsonl.gz")):
-            for k, rs in _units(load_records(part)).items():
-                if len(rs) != per_unit:
-                    raise ValueError(f"{part}: unit {k} has {len(rs)} records, not {per_unit}")
-                if any(r.get("config_hash", meta["hash"]) != meta["hash"] for r in rs):
-                    raise ValueError(f"{part}: records of another sweep than {meta['hash']}")
-                if k not in done:
-                    added.extend(rs)
-                    done.add(k)
-                    n += 1
+        for k, rs in units.items():
+            if k not in done:
+                added.extend(rs)
+                done.add(k)
+                n += 1
         if added:
             kept = [r for k, rs in have.items() if len(rs) == per_unit for r in rs]
             text = "".join(json.dumps(r) + "\n" for r in kept + added)

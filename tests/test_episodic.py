@@ -171,7 +171,8 @@ def test_files_without_flags_load_as_never_terminating(tmp_path) -> None:
     ("terminated", "match"),
     [
         (np.array([False, True]), r"different lengths .*terminated=2"),
-        (np.array([0, 0, 1]), "terminated must be a bool flag per transition, got torch.int64"),
+        (np.array([0, 0, 1]), "terminated must be a bool flag per transition, got int64"),
+        (np.array([0, 0, 1], dtype=np.uint8), "must be a bool flag per transition, got uint8"),
         (np.array([0.0, 0.0, 1.0]), "terminated must be a bool"),
         (np.zeros((3, 1), dtype=bool), r"terminated must be 1-D \[N\]"),
     ],

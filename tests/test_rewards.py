@@ -254,7 +254,9 @@ def test_the_transition_reward_of_a_q_network_has_it_as_optimal_q_on_any_dynamic
 
     torch.manual_seed(0)
     n_s, n_a, gamma = 7, 3, 0.8
-    net = MLPScore(ObservationFeatures(n_s), n_a, hidden=(16,))
+    # in float64: float32 rows computed one at a time and seven at a time round differently
+    # (by 3e-8 on some CPUs), which is not what this checks
+    net = MLPScore(ObservationFeatures(n_s), n_a, hidden=(16,)).double()
     model = InverseBellmanReward(net, gamma)
     eye = torch.eye(n_s, dtype=torch.float64)
     with torch.no_grad():

@@ -372,6 +372,9 @@ def test_demo_episodes_keeps_the_first_trajectories(demos: Path, capsys) -> None
         (["--hidden", "100000,100000", "--score", "mlp"], r"more than 50,000,000"),
         (["--patience", "-1"], r"--patience -1: must be >= 1"),
         (["--eval-episodes", "0"], r"--eval-episodes 0: must be >= 1"),
+        (["--seed", "-1"], r"--seed -1: must be >= 0"),
+        (["--eval-seed", "-5"], r"--eval-seed -5: must be >= 0"),
+        (["--lr", "1e300"], r"--lr 1e\+300: too large for a step size"),
     ],
 )
 def test_bad_numbers_exit_2_before_any_work(flags, pattern, tmp_path: Path, capsys) -> None:
@@ -508,3 +511,78 @@ def test_a_task_default_applies_to_mlp_runs_unless_a_flag_is_given(
             assert isinstance(act, torch.nn.Tanh if want[0] == "tanh" else torch.nn.ReLU)
     garnet = train.parse_config(["--algo", "rcal", "--score", "mlp"])
     assert (train.mlp_activation(garnet), train.normalizes_obs(garnet)) == ("relu", False)
+
+
+class ShiftedCartPole(gymnasium.Env):
+    """CartPole whose actions are ``Discrete(2, start=1)``: 1 pushes left, 2 right; any other
+    action is an error."""
+
+    def __init__(self) -> None:
+        self.inner = gymnasium.make("CartPole-v1").unwrapped
+        self.observation_space = self.inner.observation_space
+        self.action_space = gymnasium.spaces.Discrete(2, start=1)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        return self.inner.reset(seed=seed, options=options)
+
+    def step(self, action: int):
+        if int(action) not in (1, 2):
+            raise RuntimeError(f"action {action} is not one of this env's (1, 2)")
+        return self.inner.step(int(action) - 1)
+
+
+def test_an_action_space_that_starts_above_0_is_scored_with_its_own_actions(
+    demos: Path, tmp_path: Path, capsys
+) -> None:
+    """The data hold actions shifted to [0, n); the rollouts give the env its own. The same
+    demonstrations on CartPole and on CartPole with actions 1 and 2 train the same network and
+    return the same episodes."""
+    if "lfd-test/ShiftedCartPole-v0" not in gymnasium.registry:
+        gymnasium.register(
+            "lfd-test/ShiftedCartPole-v0", entry_point=ShiftedCartPole, max_episode_steps=500
+        )
+    flags = ["--demos", str(demos), "--score", "mlp", "--steps", "30", "--no-progress"]
+    flags += ["--nonexpert-trajectories", "0", "--eval-episodes", "3"]
+    flags += ["--activation", "tanh", "--no-normalize-obs"]  # CartPole-v1's task settings
+    returns = []
+    for i, env in enumerate(("CartPole-v1", "lfd-test/ShiftedCartPole-v0")):
+        out = tmp_path / f"r{i}"
+        assert train.main(["--env", env, *flags, "--out", str(out)]) == 0, capsys.readouterr()
+        returns.append(np.load(out / "eval_returns.npy", allow_pickle=False))
+    np.testing.assert_array_equal(returns[0], returns[1])
+    assert returns[0].mean() > 20  # a trained controller, not an episode cut short
+
+
+def test_garnet_nonexpert_demos_replace_the_sampled_d_ne(tmp_path: Path, capsys) -> None:
+    from lfd_torch.data import sample_mdp, uniform_policy
+    from lfd_torch.envs import make_garnet
+
+    garnet = make_garnet(1, gamma=0.9, seed=0)
+    d_ne = sample_mdp(
+        garnet.mdp,
+        uniform_policy(garnet.n_states, garnet.n_actions),
+        n_trajectories=3,
+        horizon=4,
+        rng=np.random.default_rng(7),
+    )
+    path = tmp_path / "d_ne.npz"
+    d_ne.save(path)
+    cfg = train.parse_config(["--n-dims", "1", "--nonexpert-demos", str(path)])
+    problem = train.make_problem(cfg)
+    n_e = len(problem.expert)
+    got = problem.transitions.select(torch.arange(n_e, len(problem.transitions)))
+    for name in ("states", "actions", "next_states"):
+        assert torch.equal(getattr(got, name), getattr(d_ne, name)), name
+    out = tmp_path / "missing"
+    argv = ["--n-dims", "1", "--nonexpert-demos", str(tmp_path / "no.npz"), "--out", str(out)]
+    assert train.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "--nonexpert-demos" in err and "no such file" in err and not out.exists()
+
+
+def test_a_refused_run_removes_the_parents_it_made(demos: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "a" / "b" / "run"
+    argv = ["--env", "CartPole-v1", "--demos", str(demos), "--algo", "scirl", "--out", str(out)]
+    assert train.main([*argv, "--no-progress"]) == 2
+    assert "needs integer states" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()

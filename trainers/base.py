@@ -141,7 +141,12 @@ class NormalizedSubgradient(torch.optim.Optimizer):
     @torch.no_grad()
     def step(self, closure: Callable[[], float] | None = None) -> None:  # type: ignore[override]
         grads = [p.grad for g in self.param_groups for p in g["params"] if p.grad is not None]
-        norm = torch.sqrt(sum((gr.double() ** 2).sum() for gr in grads)) if grads else 0.0
+        norm: Tensor | float = 0.0
+        if grads:  # the squares summed one parameter after another (as sum() would)
+            total = (grads[0].double() ** 2).sum()
+            for gr in grads[1:]:
+                total = total + (gr.double() ** 2).sum()
+            norm = torch.sqrt(total)
         if float(norm) > 0:
             for group in self.param_groups:
                 alpha = group["scale"] / (self.t + 1)

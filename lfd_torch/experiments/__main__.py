@@ -193,10 +193,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     suffix = "-transfer" if sweep.transfer else ""
     out = Path(args.out or f"runs/bridging-{args.preset}{suffix}")
     if args.report_only:
-        from lfd_torch.experiments.aggregate import load_records, write_report
+        from lfd_torch.experiments.aggregate import load_records, records_file, write_report
         from lfd_torch.experiments.runner import RESULTS
 
-        path = out / RESULTS
+        path = records_file(out, RESULTS)  # a committed folder keeps them gzipped
         # read once: a running sweep keeps appending, and the count must be the report's; no
         # lock (it writes no records)
         try:

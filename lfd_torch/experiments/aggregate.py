@@ -115,8 +115,12 @@ def load_records(path: PathLike) -> list[dict[str, Any]]:
     path = Path(path)
     if path.suffix == ".gz":
         import gzip
+        import zlib
 
-        lines = gzip.decompress(path.read_bytes()).decode().split("\n")
+        try:
+            lines = gzip.decompress(path.read_bytes()).decode().split("\n")
+        except (EOFError, OSError, zlib.error, UnicodeDecodeError) as err:
+            raise ValueError(f"{path}: not a whole gzipped records file ({err})") from None
     else:
         lines = path.read_text().split("\n")
     last = max((i for i, line in enumerate(lines) if line.strip()), default=-1)
@@ -141,8 +145,24 @@ def load_records(path: PathLike) -> list[dict[str, Any]]:
         missing = [k for k in REQUIRED_KEYS if k not in rec]
         if missing:
             raise ValueError(f"{path}:{i + 1}: record lacks {', '.join(missing)}")
+        wrong = [k for k in ("figure", "H_E", "garnet", "dataset") if not _integer(rec[k])]
+        if not isinstance(rec["algo"], str):
+            wrong.append("algo")
+        if rec["T"] is not None and not (
+            isinstance(rec["T"], int | float) and not isinstance(rec["T"], bool)
+        ):
+            wrong.append("T")
+        if wrong:
+            raise ValueError(
+                f"{path}:{i + 1}: the record's {', '.join(wrong)} must be integers (algo a "
+                "name, T a number or null)"
+            )
         records.append(rec)
     return records
+
+
+def _integer(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
 
 
 # ----------------------------------------------------------------------------------- statistics

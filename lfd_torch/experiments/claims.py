@@ -256,6 +256,17 @@ def _across(
     if not hs:
         return _untested(name, [f"H_E shared by fig {fig_a} and fig {fig_b} for {algo}"])
     t_a, t_b = rs.avg(fig_a, algo, hs, "mean_T"), rs.avg(fig_b, algo, hs, "mean_T")
+    g_a, g_b = rs.per_garnet(fig_a, algo, hs, "mean_T"), rs.per_garnet(fig_b, algo, hs, "mean_T")
+    on = ""
+    if g_a is not None and g_b is not None and set(g_a) != set(g_b):
+        # a partial sweep: the two figures hold different Garnets; compare them on those both
+        # hold, or a difference of Garnets would pass for a difference of settings
+        shared = sorted(set(g_a) & set(g_b))
+        if not shared:
+            return _untested(name, [f"Garnets shared by fig {fig_a} and fig {fig_b} for {algo}"])
+        t_a = float(np.mean([g_a[p] for p in shared]))
+        t_b = float(np.mean([g_b[p] for p in shared]))
+        on = f", on the {len(shared)} Garnets both hold"
     margin, text = None, ""
     if paired:
         pair = _paired(
@@ -266,7 +277,8 @@ def _across(
     return _part(
         name,
         bool(test(t_a, t_b)),
-        f"{algo} mean_T {_hs(hs)}: fig {fig_a} {t_a:.3g}, fig {fig_b} {t_b:.3g} ({rule}){text}",
+        f"{algo} mean_T {_hs(hs)}{on}: fig {fig_a} {t_a:.3g}, fig {fig_b} {t_b:.3g} ({rule})"
+        + text,
         margin=margin,
     )
 

@@ -387,14 +387,40 @@ def _builds_on(cfg: Any) -> str | None:
     return None
 
 
-# the libraries whose versions can move a sweep's numbers: scikit-learn's tree builder breaks
-# ties differently from one release to the next (boosted RCAL's T on a figure 7 unit differs
-# between 1.8.0 and 1.9.0), and numpy, scipy and torch round their reductions their own way
+# what can move a sweep's numbers besides its code: the libraries' versions, and the CPU, whose
+# vector units round reductions their own way. Boosted RCAL's trees amplify the last digit: the
+# committed paper-v1 unit 8,3,2 recomputes within 2e-15 on another CPU on every line but
+# boosted RCAL and CSI, which move by up to 0.05 in T; scikit-learn 1.8.0 and 1.9.x build other
+# trees on the same unit
 NUMERIC_LIBRARIES = ("numpy", "scipy", "scikit-learn", "torch")
 
 
-def library_versions() -> dict[str, str]:
-    """The installed versions of :data:`NUMERIC_LIBRARIES` (``"absent"`` for one that is not)."""
+def cpu_name() -> str:
+    """The CPU as ``vendor family F model M`` (Linux, from ``/proc/cpuinfo``), else
+    ``platform.processor()`` or ``platform.machine()``."""
+    import platform
+
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        text = ""
+    fields: dict[str, str] = {}
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key in ("vendor_id", "cpu family", "model", "model name") and key not in fields:
+            fields[key] = value.strip()
+    if "cpu family" in fields:
+        return (
+            f"{fields.get('vendor_id', '?')} family {fields['cpu family']} model "
+            f"{fields.get('model', '?')} ({fields.get('model name', '?')})"
+        )
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def numeric_environment() -> dict[str, str]:
+    """The installed versions of :data:`NUMERIC_LIBRARIES` (``"absent"`` for one that is not)
+    and the CPU (``"cpu"``, :func:`cpu_name`)."""
     from importlib.metadata import PackageNotFoundError, version
 
     out = {}
@@ -403,15 +429,32 @@ def library_versions() -> dict[str, str]:
             out[name] = version(name)
         except PackageNotFoundError:
             out[name] = "absent"
+    out["cpu"] = cpu_name()
     return out
+
+
+def package_roots() -> dict[str, Path]:
+    """Where ``lfd_torch``, ``lfd_torch.envs`` and ``lfd_torch.trainers`` come from: the folder
+    above each package (symlinks resolved). In a checkout the three are one folder; an editable
+    install with another checkout first on ``PYTHONPATH`` can mix two."""
+    import importlib
+
+    roots = {}
+    for name in ("lfd_torch", "lfd_torch.envs", "lfd_torch.trainers"):
+        module = importlib.import_module(name)
+        roots[name] = Path(str(module.__file__)).resolve().parent.parent
+    return roots
 
 
 def code_version() -> str:
     """The git commit of this checkout (``+dirty`` with uncommitted changes to tracked files),
-    or the package version outside a git checkout."""
+    or the package version outside a git checkout; ``+mixed`` when ``lfd_torch.envs`` or
+    ``lfd_torch.trainers`` come from another folder than ``lfd_torch`` (:func:`package_roots`:
+    the commit would not name the code that ran)."""
     import subprocess
 
     root = Path(__file__).resolve().parents[2]
+    mixed = "+mixed" if len(set(package_roots().values())) > 1 else ""
 
     def git(*args: str) -> str:
         done = subprocess.run(
@@ -426,10 +469,10 @@ def code_version() -> str:
         from importlib.metadata import PackageNotFoundError, version
 
         try:
-            return f"lfd_torch {version('lfd_torch')}"
+            return f"lfd_torch {version('lfd_torch')}{mixed}"
         except PackageNotFoundError:
-            return "unknown"
-    return commit + ("+dirty" if dirty else "")
+            return "unknown" + mixed
+    return commit + ("+dirty" if dirty else "") + mixed
 
 
 class SweepMismatch(Exception):
@@ -495,8 +538,8 @@ def sweep_lock(out: Path) -> Iterator[Path]:
         os.close(fd)
 
 
-def _versions(libraries: dict[str, str]) -> str:
-    return " ".join(f"{k} {v}" for k, v in sorted(libraries.items()))
+def _versions(environment: dict[str, str]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in environment.items())
 
 
 class ResultStore:
@@ -517,6 +560,19 @@ class ResultStore:
         out.mkdir(parents=True, exist_ok=True)
         meta = out / SWEEP_FILE
         old: dict[str, Any] = {}
+        if (out / (RESULTS + ".gz")).exists() and not self.path.exists() and not force:
+            # a committed folder keeps its records gzipped: running here would start over
+            raise CorruptResults(
+                f"{out} holds {RESULTS}.gz and no {RESULTS}: gunzip it to resume this sweep "
+                "there (or use another --out)"
+            )
+        if self.path.is_file() and not meta.exists():
+            if not force:
+                raise CorruptResults(
+                    f"{out} holds {RESULTS} but no {SWEEP_FILE}, so not which sweep made "
+                    "them; restore its sweep.json, use another --out, or --force to start over"
+                )
+            self.path.unlink()
         if meta.exists():
             try:
                 old = json.loads(meta.read_text())
@@ -542,7 +598,9 @@ class ResultStore:
         records, rewrite = self._read()
         # the code that writes records: a resumed sweep whose code changed is warned about
         # (its arguments are the same, so its hash is; its numbers may not be)
-        commits = [] if force else list(old.get("commits", []))
+        # --force on the same sweep keeps its records, and so what made them
+        same = old.get("hash") == self.hash
+        commits = list(old.get("commits", [])) if same else []
         here = code_version()
         if commits and here not in commits:
             print(
@@ -553,18 +611,19 @@ class ResultStore:
             )
         if here not in commits:
             commits.append(here)
-        # and the library versions that write them (sweeps written before this have none)
-        libraries = [] if force else list(old.get("libraries", []))
-        now = library_versions()
-        if libraries and now not in libraries:
+        # and the library versions and CPU that write them (older sweeps have none)
+        environments = list(old.get("environments", [])) if same else []
+        now = numeric_environment()
+        if environments and now not in environments:
             print(
-                f"warning: {out} holds records made with {_versions(libraries[-1])}; this is "
+                f"warning: {out} holds records made with {_versions(environments[-1])}; this is "
                 f"{_versions(now)}. Boosted RCAL's trees (and the last digits of other numbers) "
-                "may differ; install the versions of the records to resume them unchanged",
+                "may differ; resume with the versions and CPU of the records to keep them one "
+                "computation",
                 file=sys.stderr,
             )
-        if now not in libraries:
-            libraries.append(now)
+        if now not in environments:
+            environments.append(now)
         atomic_write_text(
             meta,
             json.dumps(
@@ -572,7 +631,7 @@ class ResultStore:
                     "hash": self.hash,
                     "sweep": sweep.to_json(),
                     "commits": commits,
-                    "libraries": libraries,
+                    "environments": environments,
                 },
                 indent=2,
             ),
@@ -608,6 +667,11 @@ class ResultStore:
                 raise CorruptResults(
                     f"{self.path}:{i + 1}: record lacks {', '.join(missing)}; fix or delete "
                     "that line"
+                )
+            if rec.get("config_hash", self.hash) != self.hash:
+                raise CorruptResults(
+                    f"{self.path}:{i + 1}: a record of sweep {rec['config_hash']}, not of this "
+                    f"one ({self.hash}); the file mixes sweeps: use another --out"
                 )
             records.append(rec)
         return records, bool(text) and not text.endswith("\n")

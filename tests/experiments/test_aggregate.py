@@ -430,3 +430,21 @@ def test_coverage_counts_what_each_figure_rests_on(tmp_path: Path) -> None:
     assert "fig 7: 2 Garnets x 3 data sets (6 runs); fig 8: 1 Garnets x 1 data sets (1 runs)" in (
         text.read_text()
     )
+
+
+def test_a_comparison_across_figures_of_a_partial_sweep_uses_the_garnets_both_hold() -> None:
+    """Figure 7 on Garnets 0-5, figure 8 on Garnets 0-2 only, with figure 8 equal to figure 7
+    on those three: the two figures are the same there, whatever Garnets 3-5 hold."""
+    fig7 = [[0.2, 0.2], [0.4, 0.4], [0.6, 0.6], [0.9, 0.9], [0.9, 0.9], [0.9, 0.9]]
+    recs = grid("Tree", fig7) + [{**r, "figure": 8, "setting": 2} for r in grid("Tree", fig7[:3])]
+    rs = C._Rows(A.summarize(recs))
+    part = C._across(rs, "x", "Tree", 7, 8, lambda a, b: abs(a - b) < 1e-12, "equal", paired=False)
+    assert part["holds"], part["numbers"]
+    assert (
+        "on the 3 Garnets both hold" in part["numbers"]
+        and "fig 7 0.4, fig 8 0.4" in part["numbers"]
+    )
+    # with every Garnet in both, the figures' own means (as before)
+    full = grid("Tree", fig7) + [{**r, "figure": 8, "setting": 2} for r in grid("Tree", fig7)]
+    part = C._across(C._Rows(A.summarize(full)), "x", "Tree", 7, 8, lambda a, b: a == b, "eq")
+    assert part["holds"] and "both hold" not in part["numbers"]

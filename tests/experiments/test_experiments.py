@@ -518,27 +518,128 @@ def test_a_transfer_sweep_runs_garnet_by_garnet_through_its_figures() -> None:
     assert Unit(7, 0, 0).key == (7, 0, 0)
 
 
-def test_a_resumed_sweep_records_its_library_versions_and_warns_when_they_changed(
+def test_a_resumed_sweep_records_its_library_versions_and_cpu_and_warns_when_they_changed(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """sweep.json lists the numpy, scipy, scikit-learn and torch versions that wrote the
-    records (scikit-learn's releases break tree ties differently); a change is said."""
+    """sweep.json lists the numpy, scipy, scikit-learn and torch versions and the CPU that wrote
+    the records (scikit-learn's releases break tree ties differently, CPUs round differently);
+    a change is said."""
     from importlib.metadata import version
 
-    from lfd_torch.experiments.runner import ResultStore
+    from lfd_torch.experiments.runner import ResultStore, cpu_name
 
     ResultStore(tmp_path, TINY)
     meta = json.loads((tmp_path / "sweep.json").read_text())
-    assert meta["libraries"] == [
-        {n: version(n) for n in ("numpy", "scipy", "scikit-learn", "torch")}
-    ]
+    libraries = ("numpy", "scipy", "scikit-learn", "torch")
+    assert meta["environments"] == [{**{n: version(n) for n in libraries}, "cpu": cpu_name()}]
     ResultStore(tmp_path, TINY)
     assert "warning" not in capsys.readouterr().err
-    old = {**meta["libraries"][0], "scikit-learn": "1.8.0"}
-    meta["libraries"] = [old]
+    old = {**meta["environments"][0], "scikit-learn": "1.8.0"}
+    meta["environments"] = [old]
     (tmp_path / "sweep.json").write_text(json.dumps(meta))
     ResultStore(tmp_path, TINY)
     err = capsys.readouterr().err
     assert "scikit-learn 1.8.0" in err and f"scikit-learn {version('scikit-learn')}" in err
-    assert json.loads((tmp_path / "sweep.json").read_text())["libraries"][0] == old
-    assert len(json.loads((tmp_path / "sweep.json").read_text())["libraries"]) == 2
+    environments = json.loads((tmp_path / "sweep.json").read_text())["environments"]
+    assert environments[0] == old and len(environments) == 2
+
+
+def test_cpu_name_reads_proc_cpuinfo() -> None:
+    from lfd_torch.experiments.runner import cpu_name
+
+    text = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    name = cpu_name()
+    if "cpu family" in text:
+        family = next(
+            v
+            for k, _, v in (ln.partition(":") for ln in text.splitlines())
+            if k.strip() == "cpu family"
+        ).strip()
+        assert f"family {family} model " in name
+    assert name
+
+
+def test_records_without_their_sweep_file_or_of_another_sweep_are_refused(
+    tmp_path: Path,
+) -> None:
+    """A results.jsonl with no sweep.json, one with records of another hash, or only a
+    results.jsonl.gz: one line, nothing rewritten; --force starts over where it may."""
+    from lfd_torch.experiments.runner import CorruptResults, ResultStore
+
+    ResultStore(tmp_path / "a", TINY)
+    record = {"figure": 7, "garnet": 0, "dataset": 0, "config_hash": "0123456789abcdef"}
+    (tmp_path / "a" / "results.jsonl").write_text(json.dumps(record) + "\n")
+    with pytest.raises(CorruptResults, match="a record of sweep 0123456789abcdef"):
+        ResultStore(tmp_path / "a", TINY)
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "results.jsonl").write_text(json.dumps(record) + "\n")
+    with pytest.raises(CorruptResults, match="but no sweep.json"):
+        ResultStore(tmp_path / "b", TINY)
+    assert (tmp_path / "b" / "results.jsonl").read_text() == json.dumps(record) + "\n"
+    assert ResultStore(tmp_path / "b", TINY, force=True).done == set()
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "results.jsonl.gz").write_bytes(b"")
+    with pytest.raises(CorruptResults, match="gunzip it"):
+        ResultStore(tmp_path / "c", TINY)
+
+
+def test_force_on_the_same_sweep_keeps_what_made_its_records(tmp_path: Path) -> None:
+    from lfd_torch.experiments.runner import ResultStore, code_version
+
+    ResultStore(tmp_path, TINY)
+    meta = json.loads((tmp_path / "sweep.json").read_text())
+    meta["commits"] = ["0123456789ab"]
+    (tmp_path / "sweep.json").write_text(json.dumps(meta))
+    ResultStore(tmp_path, TINY, force=True)
+    commits = json.loads((tmp_path / "sweep.json").read_text())["commits"]
+    assert commits == ["0123456789ab", code_version()]
+
+
+@pytest.mark.parametrize(
+    ("meta", "records", "message"),
+    [
+        ("good", '{"figure": 7, "garnet": 0\n{"x": 1}\n', "corrupt record"),
+        ("bad hash", "", "is not its sweep's"),
+        ("good", "", "no records there"),
+    ],
+)
+def test_check_records_says_bad_records_in_one_line_with_exit_2(
+    tmp_path: Path, meta: str, records: str, message: str
+) -> None:
+    """Exit 1 means a unit differs: a corrupt records file or sweep.json is exit 2."""
+    digest = TINY.config_hash() if meta == "good" else "0000000000000000"
+    (tmp_path / "sweep.json").write_text(
+        json.dumps({"sweep": dataclasses.asdict(TINY), "hash": digest})
+    )
+    if records:
+        (tmp_path / "results.jsonl").write_text(records)
+    root = Path(__file__).resolve().parents[2]
+    script = [sys.executable, "scripts/check_records.py", str(tmp_path), "--unit", "7,0,0"]
+    res = subprocess.run(script, cwd=root, capture_output=True, text=True)
+    assert res.returncode == 2, res.stderr
+    assert message in res.stderr and "Traceback" not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_check_records_takes_a_recomputed_nan_as_the_same() -> None:
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[2]
+    spec = importlib.util.spec_from_file_location("cr", root / "scripts" / "check_records.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    nan = float("nan")
+    assert module._same(nan, nan, 0.0) and not module._same(nan, 0.5, 0.1)
+    assert not module._same(0.5, nan, 0.1) and module._same(0.5, 0.5 + 1e-13, 1e-12)
+
+
+def test_code_from_two_checkouts_is_named_mixed(monkeypatch: pytest.MonkeyPatch) -> None:
+    from lfd_torch.experiments import runner
+
+    roots = runner.package_roots()
+    assert len(set(roots.values())) == 1  # a checkout (or an install) gives one folder
+    assert not runner.code_version().endswith("+mixed")
+    monkeypatch.setattr(
+        runner, "package_roots", lambda: {**roots, "lfd_torch.envs": Path("/elsewhere")}
+    )
+    assert runner.code_version().endswith("+mixed")

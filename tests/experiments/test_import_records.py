@@ -89,7 +89,7 @@ def test_records_of_unknown_library_versions_are_imported_with_a_warning(
     src = tmp_path / "transfer"
     run_sweep(Sweep(figures=(7,), transfer=True, **BASE), src, workers=1, progress=False)
     meta = json.loads((src / "sweep.json").read_text())
-    del meta["libraries"]  # as sweeps written before the versions were recorded
+    del meta["environments"]  # as sweeps written before the versions were recorded
     (src / "sweep.json").write_text(json.dumps(meta))
     capsys.readouterr()
     assert script.import_records(src, tmp_path / "paper", Sweep(figures=(7,), **BASE)) == 2

@@ -64,7 +64,7 @@ def test_parts_resume_a_sweep_to_the_numbers_of_a_fresh_one(tmp_path: Path) -> N
     assert script.restore(parts, other) == 0
     for folder in (parts, other):  # the versions that made the records travel with them
         meta = json.loads((folder / "sweep.json").read_text())
-        assert meta["libraries"] == json.loads((run / "sweep.json").read_text())["libraries"]
+        assert meta["environments"] == json.loads((run / "sweep.json").read_text())["environments"]
     resumed = run_sweep(SWEEP, other, workers=1, progress=False)
     assert _rows(resumed.path) == _rows(store.path)
     # a part of Garnets 0-1 only: the runner computes Garnet 2 to the same numbers
@@ -87,3 +87,50 @@ def test_another_sweeps_folder_is_refused_with_one_line(tmp_path: Path, capsys) 
     assert "--block" in capsys.readouterr().err
     assert script.main(["save", str(tmp_path / "none"), str(tmp_path / "p")]) == 2
     assert not (tmp_path / "p").exists()
+
+
+def _fake_unit(meta_hash: str, garnet: int, dataset: int) -> list[dict]:
+    return [
+        {
+            "figure": 7, "garnet": garnet, "dataset": dataset, "algo": algo, "H_E": 5,
+            "T": 0.5, "config_hash": meta_hash, "seconds": 0.0,
+        }
+        for algo in SWEEP.algorithms
+    ]  # fmt: skip
+
+
+def test_restore_checks_every_part_and_the_run_before_writing(tmp_path: Path) -> None:
+    import gzip
+
+    script = _script()
+    h = SWEEP.config_hash()
+    meta = {"hash": h, "sweep": SWEEP.to_json(), "commits": []}
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    (parts / "sweep.json").write_text(json.dumps(meta))
+    good = "".join(json.dumps(r) + "\n" for q in (0, 1) for r in _fake_unit(h, 0, q))
+    (parts / "fig7-g000-000.jsonl.gz").write_bytes(gzip.compress(good.encode(), mtime=0))
+    # a run holding a record of another sweep: refused, nothing written there
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "results.jsonl").write_text(json.dumps(_fake_unit("ffff", 1, 0)[0]) + "\n")
+    with pytest.raises(ValueError, match="a record of sweep ffff"):
+        script.restore(parts, run)
+    assert not (run / "sweep.json").exists()
+    # a damaged part: one line naming it, before the run is touched
+    blob = gzip.compress(good.encode(), mtime=0)
+    (parts / "fig7-g001-001.jsonl.gz").write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(ValueError, match="fig7-g001-001.jsonl.gz: not a whole gzipped"):
+        script.restore(parts, tmp_path / "fresh")
+    assert not (tmp_path / "fresh" / "sweep.json").exists()
+    (parts / "fig7-g001-001.jsonl.gz").unlink()
+    assert script.restore(parts, tmp_path / "fresh") == 2
+    # save refuses a part that the run's records no longer match
+    lines = (tmp_path / "fresh" / "results.jsonl").read_text().splitlines()
+    changed = json.loads(lines[0])
+    changed["T"] = 0.25
+    (tmp_path / "fresh" / "results.jsonl").write_text(
+        "\n".join([json.dumps(changed), *lines[1:]]) + "\n"
+    )
+    with pytest.raises(ValueError, match="differs from"):
+        script.save(tmp_path / "fresh", parts, block=1)
