@@ -27,7 +27,13 @@ from typing import Any
 
 from lfd_torch.atomic import atomic_write_bytes, atomic_write_text
 from lfd_torch.experiments.aggregate import load_records, records_file
-from lfd_torch.experiments.runner import RESULTS, SWEEP_FILE, SweepLocked, sweep_lock
+from lfd_torch.experiments.runner import (
+    RESULTS,
+    SWEEP_FILE,
+    SweepLocked,
+    numeric_environment,
+    sweep_lock,
+)
 
 Key = tuple[int, int, int]
 
@@ -54,6 +60,8 @@ def _merge_meta(into: Path, meta: dict[str, Any]) -> None:
                 f"{into} holds sweep {old['hash']}, the source {meta['hash']}: another sweep"
             )
         merged = {**old, **meta}
+        if "made_in" in old:
+            merged["made_in"] = old["made_in"]
         for key in ("commits", "environments"):
             both = list(old.get(key, []))
             both += [v for v in meta.get(key, []) if v not in both]
@@ -117,6 +125,20 @@ def save(run: Path, parts: Path, block: int) -> list[str]:
                 continue
             atomic_write_bytes(parts / name, blob)
             written.append(name)
+    if written:
+        # which environment made each part: the run's latest (a runner that records none ran
+        # where this runs, in the usual setup: the same machine and virtual environment)
+        env = (meta.get("environments") or [numeric_environment()])[-1]
+        here = _meta(parts)
+        environments = list(here.get("environments", []))
+        if env not in environments:
+            environments.append(env)
+        made_in = dict(here.get("made_in", {}))
+        made_in.update({name: environments.index(env) for name in written})
+        atomic_write_text(
+            parts / SWEEP_FILE,
+            json.dumps({**here, "environments": environments, "made_in": made_in}, indent=2),
+        )
     return written
 
 

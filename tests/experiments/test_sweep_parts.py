@@ -57,6 +57,11 @@ def test_parts_resume_a_sweep_to_the_numbers_of_a_fresh_one(tmp_path: Path) -> N
     run_sweep(SWEEP, run, workers=1, progress=False)  # completes Garnet 2
     assert script.save(run, parts, block=2) == ["fig7-g002-002.jsonl.gz"]
     assert (parts / "fig7-g000-001.jsonl.gz").read_bytes() == first
+    meta = json.loads((parts / "sweep.json").read_text())  # which environment made each part
+    assert meta["made_in"] == {"fig7-g000-001.jsonl.gz": 0, "fig7-g002-002.jsonl.gz": 0}
+    assert (
+        meta["environments"][0] == json.loads((run / "sweep.json").read_text())["environments"][-1]
+    )
 
     # another machine: the parts restored, the sweep resumes with nothing left to run
     other = tmp_path / "other"
