@@ -27,6 +27,7 @@ import pytest
 
 from lfd_torch.experiments.aggregate import load_records
 from lfd_torch.experiments.runner import Unit, numeric_environment, run_unit
+from tests.script_loader import load_script
 
 ROOT = Path(__file__).resolve().parents[2]
 ROUNDING = 1e-12
@@ -40,15 +41,7 @@ def tree_fitted(algo: str) -> bool:
 
 
 def _check_records():
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(
-        "check_records", ROOT / "scripts" / "check_records.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("check_records")
 
 
 def test_tree_fitted_names_the_lines_that_boost_or_regress() -> None:

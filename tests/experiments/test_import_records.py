@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
@@ -10,26 +9,16 @@ import pytest
 
 from lfd_torch.experiments import Sweep
 from lfd_torch.experiments.runner import run_sweep
+from tests.script_loader import load_script, record_rows
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location(
-        "import_records", ROOT / "scripts/import_records.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("import_records")
 
 
-def _rows(path: Path) -> dict:
-    out = {}
-    for line in path.read_text().splitlines():
-        r = json.loads(line)
-        r.pop("seconds")
-        out[(r["figure"], r["garnet"], r["dataset"], r["algo"], r["H_E"])] = r
-    return out
+_rows = record_rows
 
 
 BASE = {
