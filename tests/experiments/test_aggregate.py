@@ -361,9 +361,10 @@ def test_margin_of_a_group_is_its_least_clear_pair() -> None:
     assert "CSI - MMP: -0.22" in p31["numbers"]
 
 
-def test_margin_against_the_verdict_is_not_clear() -> None:
+def test_figures_of_a_partial_sweep_are_compared_on_the_garnets_both_hold() -> None:
     # 2.3 "CSI worse in fig 8": fig 7 on 4 Garnets (mean 0.25), fig 8 on 2 (mean 0.41): the
-    # means say it holds, but on the 2 shared Garnets fig 8 is lower: not a clear margin
+    # figures' own means would say it holds, but on the 2 Garnets both hold fig 8 is lower
+    # (0.41 against 0.5): it does not, by a clear margin
     def pg(rows: list[dict], f: int, algo: str, values: dict[int, float]) -> None:
         for r in rows:
             if r["figure"] == f and r["algo"] == algo:
@@ -374,7 +375,8 @@ def test_margin_against_the_verdict_is_not_clear() -> None:
     pg(rows, 7, "CSI", {0: 0.5, 1: 0.5, 2: 0.0, 3: 0.0})
     pg(rows, 8, "CSI", {0: 0.4, 1: 0.42})
     p23 = next(p for c in A.check_claims(rows) for p in c["parts"] if p["id"] == "2.3")
-    assert p23["holds"] is True and p23["margin"] == "within noise"
+    assert p23["holds"] is False and p23["margin"] == "clear"
+    assert "on the 2 Garnets both hold: fig 7 0.5, fig 8 0.41" in p23["numbers"]
     assert "fig 8 - fig 7: -0.09, paired 95% CI [-0.1, -0.08] over 2 Garnets" in p23["numbers"]
 
 
