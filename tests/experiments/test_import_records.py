@@ -84,3 +84,25 @@ def test_records_of_unknown_library_versions_are_imported_with_a_warning(
     assert script.import_records(src, tmp_path / "paper", Sweep(figures=(7,), **BASE)) == 2
     err = capsys.readouterr().err
     assert "does not name" in err and "check_records" in err
+
+
+def test_refusals_are_one_line_with_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """A target that holds another sweep, a source that is not a sweep folder: exit 2, one
+    line, no traceback."""
+    from lfd_torch.experiments.runner import ResultStore
+
+    script = _script()
+    src = tmp_path / "src"
+    ResultStore(src, Sweep(figures=(7,), **BASE))  # an empty sweep folder
+    (src / "results.jsonl").write_text("")
+    ResultStore(tmp_path / "other", Sweep(figures=(7,), **{**BASE, "steps": 11}))
+    flags = ["--figure", "7", "--h-grid", "5", "--n-garnets", "1", "--n-datasets", "2"]
+    flags += ["--steps", "10", "--boost-steps", "3", "--shared-data", "--algorithms"]
+    flags += ["Classif,SCIRL", "--boost-depth", "6"]
+    for source, target, said in (
+        (src, tmp_path / "other", "holds a different sweep"),
+        (tmp_path / "none", tmp_path / "t", "not a sweep folder"),
+    ):
+        assert script.main([str(source), *flags, "--out", str(target)]) == 2
+        err = capsys.readouterr().err
+        assert said in err and len(err.strip().splitlines()) == 1, err
