@@ -97,7 +97,7 @@ def parse_constraints(
             )
         try:
             cls = getattr(importlib.import_module(module_name), class_name)
-        except (ImportError, AttributeError) as err:
+        except Exception as err:  # a user's module: a missing name, or one that fails to run
             raise UsageError(f"--constraint {text}: cannot import {name} ({err})") from None
         if not (isinstance(cls, type) and issubclass(cls, RewardConstraint)):
             raise UsageError(f"--constraint {text}: {name} is not a RewardConstraint subclass")
@@ -882,7 +882,11 @@ def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
         cfg,
         out=str(out),
         **resolved_optim(cfg),
-        lam=default_lam(cfg),
+        # the lambda RCAL ran with: --constraint l1:W folded into lam (fed back, the same run)
+        lam=rcal_lam(cfg),
+        constraint=type(cfg.constraint)(
+            c for c in cfg.constraint if _split_constraint(c)[0] != "l1"
+        ),
         eval_seed=eval_seed(cfg) if problem.env is not None else cfg.eval_seed,
         csi_head=csi_head(cfg, problem) if cfg.algo == "csi" else cfg.csi_head,
         activation=mlp_activation(cfg),
@@ -954,6 +958,10 @@ def check_config(cfg: TrainConfig) -> None:
         raise UsageError(f"--lam {cfg.lam}: must be >= 0")
     if cfg.lr is not None and cfg.lr <= 0:
         raise UsageError(f"--lr {cfg.lr}: must be > 0")
+    if cfg.lam is not None and any(_split_constraint(c)[0] == "l1" for c in cfg.constraint):
+        raise UsageError(
+            f"--lam {cfg.lam} and --constraint l1 both set RCAL's lambda; give one of them"
+        )
     if cfg.lr is not None and cfg.lr > 1e6:
         raise UsageError(f"--lr {cfg.lr}: too large for a step size (at most 1e6)")
     if cfg.seed < 0:
@@ -1175,7 +1183,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, _terminate)
     try:
         metrics = run(cfg)
-    except (UsageError, DataError, ValueError) as err:
+    except (UsageError, DataError, ValueError, FloatingPointError) as err:
+        # FloatingPointError: the objective became NaN (its message says what to lower)
         print(f"error: {err}", file=sys.stderr)
         return 2
     except OSError as err:  # a read-only or full --out, a vanished file: one line, nothing kept

@@ -109,6 +109,15 @@ def test_l1_sets_rcals_lambda(tmp_path: Path, capsys) -> None:
     assert _run([*FAST, "--constraint", "l1:0.5", "--out", str(a)], capsys)[0] == 0
     assert _run([*FAST, "--lam", "0.5", "--out", str(b)], capsys)[0] == 0
     assert np.array_equal(np.load(a / "policy.npy"), np.load(b / "policy.npy"))
+    # config.json holds the lambda that ran, with the l1 entry folded into it: fed back, the
+    # same run
+    config = json.loads((a / "config.json").read_text())
+    assert config["lam"] == 0.5 and config["constraint"] == []
+    assert config == {**json.loads((b / "config.json").read_text()), "out": str(a)}
+    rc, err = _run(
+        [*FAST, "--lam", "0.2", "--constraint", "l1", "--out", str(tmp_path / "c")], capsys
+    )
+    assert rc == 2 and "both set RCAL's lambda" in err and not (tmp_path / "c").exists()
 
 
 @pytest.mark.parametrize(
@@ -120,6 +129,7 @@ def test_l1_sets_rcals_lambda(tmp_path: Path, capsys) -> None:
         ("l2:heavy", r"the weight 'heavy' is not a number"),
         ("no_such_module_xyz:Thing", r"cannot import no_such_module_xyz:Thing"),
         ("tests.test_constraint_cli:NotAConstraint", r"is not a RewardConstraint subclass"),
+        ("tests.broken_constraint_module:Thing", r"cannot import tests.broken_constraint_module"),
     ],
 )
 def test_bad_constraints_exit_2_in_one_line(value: str, pattern: str, tmp_path: Path, capsys):

@@ -510,3 +510,14 @@ def test_config_json_names_the_defaults_a_csi_run_chose(
         assert rc == 0, err
         config = json.loads((out / "config.json").read_text())
         assert (config["csi_head"], config["lr"], config["out"]) == (head, 1e-2, str(out))
+
+
+def test_an_objective_that_becomes_nan_is_one_line_and_leaves_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "r"
+    code = train.main(["--score", "mlp", "--lr", "1e6", "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and "the objective became nan" in err and "lower the learning rate" in err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+    assert not list(tmp_path.iterdir())
