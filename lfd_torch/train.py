@@ -1096,6 +1096,15 @@ def _run(cfg: TrainConfig) -> dict[str, Any]:
     if out.exists() and not (cfg.force and out.is_dir()):
         raise UsageError(f"--out {out}: already exists; choose another directory or pass --force")
     problem = make_problem(cfg)  # bad data is refused before anything is written
+    if (cfg.reoptimise or cfg.rl_steps is not None) and not (
+        cfg.algo == "csi" and problem.obs_dim is not None
+    ):
+        flag = "--reoptimise" if cfg.reoptimise else "--rl-steps"
+        raise UsageError(
+            f"{flag}: only CSI on vector observations learns a reward to re-optimise with DQN "
+            f"(this run, --algo {cfg.algo} on {cfg.env}, scores its output with "
+            + ("the model)" if problem.mdp is not None else "rollouts)")
+        )
     # the parents this run makes, innermost first: a failed run removes them again
     made = [p for p in (out.parent, *out.parent.parents) if not p.exists()]
     out.parent.mkdir(parents=True, exist_ok=True)

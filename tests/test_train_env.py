@@ -586,3 +586,20 @@ def test_a_refused_run_removes_the_parents_it_made(demos: Path, tmp_path: Path, 
     assert train.main([*argv, "--no-progress"]) == 2
     assert "needs integer states" in capsys.readouterr().err
     assert not (tmp_path / "a").exists()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--algo", "csi", "--reoptimise"],  # a Garnet: scored with its model
+        ["--algo", "rcal", "--rl-steps", "100"],
+    ],
+)
+def test_reoptimising_what_learns_no_reward_module_is_refused(
+    argv: list[str], demos: Path, tmp_path: Path, capsys
+) -> None:
+    out = tmp_path / "r"
+    where = [] if argv[1] == "csi" else ["--env", "CartPole-v1", "--demos", str(demos)]
+    assert train.main([*where, *argv, "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "only CSI on vector observations learns a reward" in err and not out.exists()
