@@ -60,7 +60,7 @@ from lfd_torch.logging import RunLogger
 from lfd_torch.mdp import EvalMethod, TabularMDP, fast_method
 from lfd_torch.scores import LinearScore, MLPScore, ScoreFunction
 
-CONSTRAINT_WEIGHTS = {"l1": 0.1, "state-only": 10.0, "l2": 1.0}
+CONSTRAINT_WEIGHTS = {"l1": 0.1, "state-only": 10.0, "state-only-pairs": 10.0, "l2": 1.0}
 """The weight of a ``--constraint NAME`` given without one (a user's class: 1)."""
 
 
@@ -76,7 +76,15 @@ def parse_constraints(
     import importlib
     import math
 
-    from lfd_torch.trainers import L2Reward, RewardConstraint, StateOnlyReward
+    from lfd_torch.trainers import (
+        L2Reward,
+        RewardConstraint,
+        StateOnlyPairReward,
+        StateOnlyReward,
+    )
+
+    builtin = {"state-only": StateOnlyReward, "state-only-pairs": StateOnlyPairReward}
+    builtin["l2"] = L2Reward
 
     out: list[tuple[Any, float]] = []
     for text in cfg.constraint:
@@ -85,8 +93,8 @@ def parse_constraints(
             raise UsageError(f"--constraint {text}: the weight must be finite and >= 0")
         if name == "l1":
             continue
-        if name in ("state-only", "l2"):
-            out.append((StateOnlyReward() if name == "state-only" else L2Reward(), weight))
+        if name in builtin:
+            out.append((builtin[name](), weight))
             continue
         module_name, colon, class_name = name.partition(":")
         if not colon or not module_name or not class_name:
@@ -525,7 +533,8 @@ def make_trainer(
         )
 
     extra = parse_constraints(cfg, problem)
-    if problem.obs_dim is not None and any(c.name == "state_only_reward" for c, _ in extra):
+    state_only = ("state_only_reward", "state_only_pairs")
+    if problem.obs_dim is not None and any(c.name in state_only for c, _ in extra):
         raise UsageError(
             "--constraint state-only needs integer states: on vector observations a state-only "
             "reward is a parametrisation (a reward head that sees the observation only), not a "

@@ -22,6 +22,7 @@ from lfd_torch.trainers import (
     L2Reward,
     RCALTrainer,
     RewardConstraint,
+    StateOnlyPairReward,
     StateOnlyReward,
     implied_reward,
 )
@@ -73,6 +74,10 @@ def _run(argv: list[str], capsys) -> tuple[int, str]:
         (
             ["--constraint", "l2:0.5", "--constraint", "state-only:2", "--no-known-dynamics"],
             lambda p: [(L2Reward(), 0.5), (StateOnlyReward(), 2.0)],
+        ),
+        (
+            ["--constraint", "state-only-pairs", "--no-known-dynamics"],
+            lambda p: [(StateOnlyPairReward(), 10.0)],
         ),
         (
             ["--constraint", "tests.test_constraint_cli:NeighbourSmoothness:3"],

@@ -139,3 +139,49 @@ def test_tabular_linear_score_lookup_equals_the_one_hot_product() -> None:
     (ref @ weights).sum().backward()
     assert torch.equal(out, ref)
     assert torch.equal(grad_lookup, score.theta.grad)
+
+
+def test_state_only_pair_penalty_by_hand() -> None:
+    """Pairs first: state 0 has (0, a=0) twice with r 3 and 1 (mean 2) and (0, a=1) once with
+    r 6; the actions' unweighted mean at state 0 is 4, so |2 - 4| and |6 - 4|; state 1 has one
+    action (deviation 0). Mean over the 3 pairs: 4 / 3. (StateOnlyReward, transition by
+    transition: mean 10/3 at state 0, (1/3 + 7/3 + 8/3 + 0) / 4, also 4/3 here; the two part
+    on the stochastic case below.)"""
+    from lfd_torch.trainers import StateOnlyPairReward
+
+    d = Transitions.from_numpy(
+        states=np.array([0, 0, 0, 1]),
+        actions=np.array([0, 0, 1, 0]),
+        next_states=np.array([2, 3, 2, 2]),
+        trajectory_ids=np.arange(4),
+        steps=np.zeros(4, dtype=np.int64),
+    )
+    batch = Batch(d, d, 2, 0.5, 4)
+    score = LinearScore(TabularFeatures(4), 2)
+    with torch.no_grad():  # max Q(2, .) = 0 and max Q(3, .) = 4: r = 3 - 0, 3 - 2, 6 - 0, 5 - 0
+        score.theta.copy_(
+            torch.tensor([[3.0, 6.0], [5.0, 0.0], [0.0, 0.0], [4.0, 0.0]], dtype=torch.float64)
+        )
+    torch.testing.assert_close(
+        implied_reward(score, batch, None), torch.tensor([3.0, 1.0, 6.0, 5.0], dtype=torch.float64)
+    )
+    assert StateOnlyPairReward().penalty(score, batch, None).item() == pytest.approx(4 / 3)
+    assert StateOnlyReward().penalty(score, batch, None).item() == pytest.approx(4 / 3)
+    # a state-only reward with stochastic successors: the pair form converges to the exact 0,
+    # the per-transition form does not (the successors' spread of max Q)
+    rng = np.random.default_rng(0)
+    model = random_mdp(rng, n_states=6, n_actions=2, branching=3)
+    state_reward = torch.tensor(rng.normal(size=(6, 1))).expand(6, 2).contiguous()
+    from lfd_torch.data import sample_mdp, uniform_policy
+    from lfd_torch.mdp import q_star
+
+    mdp = TabularMDP(model.next_states, model.probs, state_reward, model.gamma)
+    q = q_star(mdp, state_reward)
+    score = LinearScore(TabularFeatures(6), 2)
+    with torch.no_grad():
+        score.theta.copy_(q)
+    many = sample_mdp(mdp, uniform_policy(6, 2), n_trajectories=4000, horizon=5, rng=rng)
+    batch = Batch(many, many, 2, model.gamma, 6)
+    assert StateOnlyPairReward().penalty(score, batch, mdp).item() < 1e-12
+    assert StateOnlyPairReward().penalty(score, batch, None).item() < 0.02
+    assert StateOnlyReward().penalty(score, batch, None).item() > 0.1

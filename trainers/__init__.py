@@ -13,6 +13,7 @@ from lfd_torch.trainers.constraints import (
     L1Sparsity,
     L2Reward,
     RewardConstraint,
+    StateOnlyPairReward,
     StateOnlyReward,
     implied_reward,
 )
@@ -50,5 +51,6 @@ __all__ = [
     "L1Sparsity",
     "L2Reward",
     "StateOnlyReward",
+    "StateOnlyPairReward",
     "implied_reward",
 ]

@@ -18,7 +18,14 @@ from lfd_torch.data import Batch
 from lfd_torch.losses import implied_reward
 from lfd_torch.mdp import TabularMDP
 
-__all__ = ["RewardConstraint", "implied_reward", "L1Sparsity", "L2Reward", "StateOnlyReward"]
+__all__ = [
+    "RewardConstraint",
+    "implied_reward",
+    "L1Sparsity",
+    "L2Reward",
+    "StateOnlyReward",
+    "StateOnlyPairReward",
+]
 
 
 class RewardConstraint(ABC):
@@ -73,3 +80,39 @@ class StateOnlyReward(RewardConstraint):
             0, states, torch.ones_like(r)
         )
         return (r - (total / count)[states]).abs().mean()
+
+
+class StateOnlyPairReward(RewardConstraint):
+    """The state-only prior with the sampled ``J*Q`` averaged over each (s, a) first.
+
+    Exact: :class:`StateOnlyReward`'s ``mean_{s,a} |R(s, a) - mean_b R(s, b)|``. Sampled: the
+    ``r_j`` of D_R averaged over the transitions of each pair (s, a) it holds, an estimate of
+    ``J*Q(s, a)``; then the mean over those pairs of ``|mean_sa - mean over the actions seen at
+    s|`` (each action once, whatever its count). :class:`StateOnlyReward` compares every
+    transition with the mean over its state's transitions, which also holds the spread of
+    ``max_b Q(s', b)`` over one pair's successors and does not vanish on a state-only reward;
+    this form's expectation does, up to the noise of few samples a pair. Tabular states only.
+    """
+
+    name = "state_only_pairs"
+
+    def penalty(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
+        r = implied_reward(score, batch, mdp)
+        if mdp is not None:
+            return (r - r.mean(-1, keepdim=True)).abs().mean()
+        states, actions = batch.transitions.states, batch.transitions.actions
+        if states.dtype.is_floating_point:
+            raise ValueError(
+                "StateOnlyPairReward without a model groups transitions by state and action and "
+                "needs integer state indices; pass the model for continuous observations"
+            )
+        n_s, n_a = int(states.max()) + 1, batch.n_actions
+        pair = states * n_a + actions
+        total = torch.zeros(n_s * n_a, dtype=r.dtype, device=r.device).index_add(0, pair, r)
+        count = torch.zeros(n_s * n_a, dtype=r.dtype, device=r.device).index_add(
+            0, pair, torch.ones_like(r)
+        )
+        seen = (count > 0).view(n_s, n_a)
+        mean_sa = (total / count.clamp(min=1)).view(n_s, n_a)
+        per_state = (mean_sa * seen).sum(1) / seen.sum(1).clamp(min=1)
+        return (mean_sa - per_state[:, None]).abs()[seen].mean()
