@@ -173,6 +173,8 @@ def _save(path: str | os.PathLike[str], net: MLPScore, fmt: str, **extra: Any) -
         "n_actions": net.n_actions,
         "hidden": _hidden(net),
         "activation": net.activation,
+        # the parameters' dtype (files without it hold float32 networks, the CLI's)
+        "dtype": str(next(net.parameters()).dtype).removeprefix("torch."),
         **extra,
         "state_dict": dict(net.state_dict()),
     }
@@ -197,8 +199,16 @@ def _net(payload: dict[str, Any]) -> MLPScore:
         # files written before the activation was a choice hold ReLU networks
         activation=payload.get("activation", "relu"),
     )
+    dtype = payload.get("dtype", "float32")
+    if dtype not in _DTYPES:
+        raise ValueError(f"reward.pt: parameter dtype {dtype!r} is not one of {sorted(_DTYPES)}")
+    net.to(_DTYPES[dtype])
     net.load_state_dict(payload["state_dict"])
     return net
+
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16}
+_DTYPES["bfloat16"] = torch.bfloat16
 
 
 class InverseBellmanReward(_ObservationQ):

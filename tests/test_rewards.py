@@ -338,3 +338,29 @@ def test_a_reward_file_without_an_activation_reads_as_relu(tmp_path: Path) -> No
     onehot = torch.nn.functional.one_hot(torch.tensor([0, 1, 1, 0, 1]), 2)
     with torch.no_grad():
         torch.testing.assert_close(again(obs, onehot), model(obs, onehot), rtol=0, atol=0)
+
+
+def test_reward_pt_keeps_the_parameters_dtype(tmp_path: Path) -> None:
+    """A float64 network reloads as float64, every output the same bit for bit; a file without
+    the field reads as float32 (the CLI's networks)."""
+    from lfd_torch.features import ObservationFeatures
+    from lfd_torch.rewards import InverseBellmanReward, StateValueReward, load_reward
+    from lfd_torch.scores import MLPScore
+
+    torch.manual_seed(0)
+    net = MLPScore(ObservationFeatures(4), 2, hidden=(8,)).double()
+    obs = torch.randn(5, 4, dtype=torch.float64)
+    for model in (InverseBellmanReward(net, 0.9), StateValueReward(net)):
+        model.save(tmp_path / "r.pt")
+        back = load_reward(tmp_path / "r.pt")
+        assert next(back.net.parameters()).dtype == torch.float64
+        assert torch.equal(back.net(obs), net(obs))
+    payload = torch.load(tmp_path / "r.pt", weights_only=True)
+    del payload["dtype"]
+    payload["state_dict"] = {k: v.float() for k, v in payload["state_dict"].items()}
+    torch.save(payload, tmp_path / "old.pt")
+    assert next(load_reward(tmp_path / "old.pt").net.parameters()).dtype == torch.float32
+    payload["dtype"] = "object"
+    torch.save(payload, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match="parameter dtype 'object'"):
+        load_reward(tmp_path / "bad.pt")
