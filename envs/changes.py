@@ -19,13 +19,22 @@ import numbers
 from collections.abc import Callable, Mapping
 from typing import Any
 
-__all__ = ["DERIVED", "make_changed_env", "numeric_attributes"]
+__all__ = ["DERIVED", "NOT_DYNAMICS", "make_changed_env", "numeric_attributes"]
 
 
 def _cartpole(env: Any) -> None:
     env.total_mass = env.masspole + env.masscart
     env.polemass_length = env.masspole * env.length
 
+
+# constructor arguments that change the task's reward, its termination or its spaces rather
+# than its dynamics: a transfer target keeps the source's reward and interface
+NOT_DYNAMICS: dict[str, tuple[str, ...]] = {
+    "CartPoleEnv": ("sutton_barto_reward", "render_mode"),
+    "MountainCarEnv": ("goal_velocity", "render_mode"),
+    "LunarLander": ("continuous", "render_mode"),
+    "AcrobotEnv": ("render_mode",),
+}
 
 DERIVED: dict[str, tuple[tuple[str, ...], Callable[[Any], None]]] = {
     # class name -> (attributes derived from others, the function that re-derives them)
@@ -60,6 +69,14 @@ def make_changed_env(env_id: str, changes: Mapping[str, Any], **make_kwargs: Any
         raise ValueError("a change of dynamics is a non-empty JSON object of names and values")
     env = gym.make(env_id, **make_kwargs)
     base = env.unwrapped
+    not_dynamics = [k for k in changes if k in NOT_DYNAMICS.get(type(base).__name__, ())]
+    if not_dynamics:
+        env.close()
+        raise ValueError(
+            f"{', '.join(not_dynamics)} changes {env_id}'s reward, termination or spaces, not "
+            "its dynamics; a transfer target keeps the source's reward (change a physical "
+            "constant instead, e.g. CartPole's length)"
+        )
     params = _constructor_arguments(type(base))
     made = {k: v for k, v in changes.items() if k in params}  # constructor arguments: any value
     if made:  # made again with them (gym.make raises for a value the env refuses)

@@ -68,8 +68,8 @@ def test_a_bad_change_names_what_is_wrong(changes, says) -> None:
 
 
 def test_a_constructor_argument_goes_to_make() -> None:
-    env = make_changed_env("CartPole-v1", {"sutton_barto_reward": True, "length": 1.0})
-    assert env.unwrapped._sutton_barto_reward is True and env.unwrapped.length == 1.0
+    env = make_changed_env("Pendulum-v1", {"g": 9.81, "max_speed": 9.0})  # g: the constructor's
+    assert env.unwrapped.g == 9.81 and env.unwrapped.max_speed == 9.0
 
 
 DEMOS = ["--env", "CartPole-v1", "--demos", "docs/experts/CartPole-v1.npz"]
@@ -125,3 +125,15 @@ def test_a_garnet_changes_with_transfer_seed(tmp_path: Path, capsys) -> None:
     rc = train.main(["--transfer-env-kwargs", '{"x": 1}', "--out", str(tmp_path / "r")])
     err = capsys.readouterr().err
     assert rc == 2 and "--transfer-seed" in err and len(err.strip().splitlines()) == 1
+
+
+def test_an_argument_that_changes_the_reward_or_the_spaces_is_refused() -> None:
+    """A transfer target keeps the source's reward and interface: CartPole's
+    ``sutton_barto_reward`` (the reward) and MountainCar's ``goal_velocity`` (when an episode
+    ends) are not changes of dynamics."""
+    for env_id, change in (
+        ("CartPole-v1", {"sutton_barto_reward": True}),
+        ("MountainCar-v0", {"goal_velocity": 0.1}),
+    ):
+        with pytest.raises(ValueError, match="not its dynamics"):
+            make_changed_env(env_id, change)
