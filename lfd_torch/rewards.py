@@ -207,8 +207,12 @@ def _net(payload: dict[str, Any]) -> MLPScore:
     return net
 
 
-_DTYPES = {"float32": torch.float32, "float64": torch.float64, "float16": torch.float16}
-_DTYPES["bfloat16"] = torch.bfloat16
+_DTYPES = {
+    "float32": torch.float32,
+    "float64": torch.float64,
+    "float16": torch.float16,
+    "bfloat16": torch.bfloat16,
+}
 
 
 class InverseBellmanReward(_ObservationQ):

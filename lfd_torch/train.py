@@ -83,8 +83,11 @@ def parse_constraints(
         StateOnlyReward,
     )
 
-    builtin = {"state-only": StateOnlyReward, "state-only-pairs": StateOnlyPairReward}
-    builtin["l2"] = L2Reward
+    builtin: dict[str, Callable[[], RewardConstraint]] = {
+        "state-only": StateOnlyReward,
+        "state-only-pairs": StateOnlyPairReward,
+        "l2": L2Reward,
+    }
 
     out: list[tuple[Any, float]] = []
     for text in cfg.constraint:

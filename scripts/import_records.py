@@ -38,7 +38,11 @@ from lfd_torch.experiments.runner import (
     ResultStore,
     SweepLocked,
     SweepMismatch,
+    check_record_hashes,
+    describe_environment,
+    merge_provenance,
     numeric_environment,
+    records_by_unit,
     sweep_lock,
 )
 
@@ -63,7 +67,7 @@ def import_records(src: Path, out: Path, target: Sweep) -> int:
         )
     environments = meta.get("environments") or []
     if numeric_environment() not in environments:
-        made = "; ".join(", ".join(f"{k} {v}" for k, v in e.items()) for e in environments)
+        made = "; ".join(describe_environment(e) for e in environments)
         print(
             f"warning: {src}'s records were made with "
             f"{made or 'library versions and a CPU its sweep.json does not name'}, not this "
@@ -80,14 +84,8 @@ def import_records(src: Path, out: Path, target: Sweep) -> int:
     if not path.exists():
         raise ValueError(f"{path} does not exist: the source holds no records")
     records = load_records(path)  # a running source's cut last line is left out
-    for r in records:
-        if r.get("config_hash") != meta["hash"]:
-            raise ValueError(
-                f"{path}: a record of sweep {r.get('config_hash')}, not {meta['hash']}"
-            )
-    by_unit: dict[tuple[int, int, int], list[dict]] = {}
-    for r in records:
-        by_unit.setdefault((r["figure"], r["garnet"], r["dataset"]), []).append(r)
+    check_record_hashes(records, meta["hash"], path)
+    by_unit = records_by_unit(records)
     per_unit = len(source.h_grid) * len(source.algorithms)
     complete = {k for k, rs in by_unit.items() if len(rs) == per_unit}
     with sweep_lock(out):
@@ -95,11 +93,7 @@ def import_records(src: Path, out: Path, target: Sweep) -> int:
         # what made the copied records goes into sweep.json before them: an import cut short
         # leaves no record without its provenance
         here = json.loads((out / SWEEP_FILE).read_text())
-        merged = {**here}
-        for key in ("commits", "environments"):
-            both = list(meta.get(key, []))
-            both += [v for v in here.get(key, []) if v not in both]
-            merged[key] = both
+        merged = {**here, **merge_provenance(meta, here)}
         atomic_write_text(out / SWEEP_FILE, json.dumps(merged, indent=2))
         copied = 0
         for key in sorted(complete - store.done):

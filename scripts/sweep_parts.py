@@ -31,7 +31,10 @@ from lfd_torch.experiments.runner import (
     RESULTS,
     SWEEP_FILE,
     SweepLocked,
+    check_record_hashes,
+    merge_provenance,
     numeric_environment,
+    records_by_unit,
     sweep_lock,
 )
 
@@ -49,8 +52,9 @@ def _meta(folder: Path) -> dict[str, Any]:
 
 
 def _merge_meta(into: Path, meta: dict[str, Any]) -> None:
-    """Write ``meta`` as ``into/sweep.json``, keeping the code and library versions that either
-    lists (``commits``, ``environments``)."""
+    """Write ``meta`` as ``into/sweep.json``, keeping the code versions and environments that
+    either lists (:func:`~lfd_torch.experiments.runner.merge_provenance`) and the parts'
+    ``made_in``."""
     path = into / SWEEP_FILE
     merged = dict(meta)
     if path.exists():
@@ -59,30 +63,10 @@ def _merge_meta(into: Path, meta: dict[str, Any]) -> None:
             raise ValueError(
                 f"{into} holds sweep {old['hash']}, the source {meta['hash']}: another sweep"
             )
-        merged = {**old, **meta}
+        merged = {**old, **meta, **merge_provenance(old, meta)}
         if "made_in" in old:
             merged["made_in"] = old["made_in"]
-        for key in ("commits", "environments"):
-            both = list(old.get(key, []))
-            both += [v for v in meta.get(key, []) if v not in both]
-            merged[key] = both
     atomic_write_text(path, json.dumps(merged, indent=2))
-
-
-def _check_hashes(records: list[dict[str, Any]], expected: str, where: Path) -> None:
-    for r in records:
-        if r.get("config_hash") != expected:
-            raise ValueError(
-                f"{where}: a record of sweep {r.get('config_hash')}, not {expected}: "
-                "another sweep's records"
-            )
-
-
-def _units(records: list[dict[str, Any]]) -> dict[Key, list[dict[str, Any]]]:
-    by: dict[Key, list[dict[str, Any]]] = {}
-    for r in records:
-        by.setdefault((r["figure"], r["garnet"], r["dataset"]), []).append(r)
-    return by
 
 
 def _per_unit(meta: dict[str, Any]) -> int:
@@ -99,10 +83,10 @@ def save(run: Path, parts: Path, block: int) -> list[str]:
     meta = _meta(run)
     path = records_file(run, RESULTS)
     records = load_records(path) if path.exists() else []
-    _check_hashes(records, meta["hash"], path)
+    check_record_hashes(records, meta["hash"], path)
     parts.mkdir(parents=True, exist_ok=True)
     _merge_meta(parts, meta)
-    by = _units(records)
+    by = records_by_unit(records)
     per_unit, s = _per_unit(meta), meta["sweep"]
     n_garnets, n_datasets = s["n_garnets"], s["n_datasets"]
     written = []
@@ -150,20 +134,19 @@ def restore(parts: Path, run: Path) -> int:
     units: dict[Key, list[dict[str, Any]]] = {}
     for part in sorted(parts.glob("fig*-g*-*.jsonl.gz")):
         records = load_records(part)
-        _check_hashes(records, meta["hash"], part)
-        for k, rs in _units(records).items():
+        check_record_hashes(records, meta["hash"], part)
+        for k, rs in records_by_unit(records).items():
             if len(rs) != per_unit:
                 raise ValueError(f"{part}: unit {k} has {len(rs)} records, not {per_unit}")
             units.setdefault(k, rs)
     run.mkdir(parents=True, exist_ok=True)
     with sweep_lock(run):
         path = run / RESULTS
-        if (run / SWEEP_FILE).exists() and _meta(run)["hash"] != meta["hash"]:
-            raise ValueError(
-                f"{run} holds sweep {_meta(run)['hash']}, the parts {meta['hash']}: another sweep"
-            )
-        have = _units(load_records(path)) if path.exists() else {}
-        _check_hashes([r for rs in have.values() for r in rs], meta["hash"], path)
+        held = _meta(run)["hash"] if (run / SWEEP_FILE).exists() else meta["hash"]
+        if held != meta["hash"]:
+            raise ValueError(f"{run} holds sweep {held}, the parts {meta['hash']}: another sweep")
+        have = records_by_unit(load_records(path)) if path.exists() else {}
+        check_record_hashes([r for rs in have.values() for r in rs], meta["hash"], path)
         _merge_meta(run, meta)
         done = {k for k, rs in have.items() if len(rs) == per_unit}
         added: list[dict[str, Any]] = []

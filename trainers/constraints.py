@@ -55,6 +55,23 @@ class L2Reward(RewardConstraint):
         return implied_reward(score, batch, mdp).pow(2).mean()
 
 
+def _exact_state_only(r: Tensor) -> Tensor:
+    """``mean_{s,a} |R(s, a) - mean_b R(s, b)|`` of an ``[S, A]`` reward."""
+    return (r - r.mean(-1, keepdim=True)).abs().mean()
+
+
+def _state_indices(batch: Batch, who: str, grouping: str) -> Tensor:
+    """D_R's integer states, which a sampled state-only penalty groups by; ``ValueError`` for
+    continuous observations."""
+    states = batch.transitions.states
+    if states.dtype.is_floating_point:
+        raise ValueError(
+            f"{who} without a model groups transitions {grouping} and needs integer state "
+            "indices; pass the model (known dynamics) for continuous observations"
+        )
+    return states
+
+
 class StateOnlyReward(RewardConstraint):
     """Pushes the implied reward towards one that depends on the state only (as R_E does).
 
@@ -67,13 +84,8 @@ class StateOnlyReward(RewardConstraint):
     def penalty(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
         r = implied_reward(score, batch, mdp)
         if mdp is not None:
-            return (r - r.mean(-1, keepdim=True)).abs().mean()
-        states = batch.transitions.states
-        if states.dtype.is_floating_point:
-            raise ValueError(
-                "StateOnlyReward without a model groups transitions by state and needs integer "
-                "state indices; pass the model (known dynamics) for continuous observations"
-            )
+            return _exact_state_only(r)
+        states = _state_indices(batch, "StateOnlyReward", "by state")
         n = int(states.max()) + 1
         total = torch.zeros(n, dtype=r.dtype, device=r.device).index_add(0, states, r)
         count = torch.zeros(n, dtype=r.dtype, device=r.device).index_add(
@@ -99,13 +111,9 @@ class StateOnlyPairReward(RewardConstraint):
     def penalty(self, score: nn.Module, batch: Batch, mdp: TabularMDP | None) -> Tensor:
         r = implied_reward(score, batch, mdp)
         if mdp is not None:
-            return (r - r.mean(-1, keepdim=True)).abs().mean()
-        states, actions = batch.transitions.states, batch.transitions.actions
-        if states.dtype.is_floating_point:
-            raise ValueError(
-                "StateOnlyPairReward without a model groups transitions by state and action and "
-                "needs integer state indices; pass the model for continuous observations"
-            )
+            return _exact_state_only(r)
+        states = _state_indices(batch, "StateOnlyPairReward", "by state and action")
+        actions = batch.transitions.actions
         n_s, n_a = int(states.max()) + 1, batch.n_actions
         pair = states * n_a + actions
         total = torch.zeros(n_s * n_a, dtype=r.dtype, device=r.device).index_add(0, pair, r)

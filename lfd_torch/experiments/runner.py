@@ -538,8 +538,43 @@ def sweep_lock(out: Path) -> Iterator[Path]:
         os.close(fd)
 
 
-def _versions(environment: dict[str, str]) -> str:
+def describe_environment(environment: dict[str, str]) -> str:
+    """One :func:`numeric_environment` entry as ``name version, ..., cpu NAME``."""
     return ", ".join(f"{k} {v}" for k, v in environment.items())
+
+
+# the lists of sweep.json that say what made the records
+PROVENANCE = ("commits", "environments")
+
+
+def merge_provenance(first: dict[str, Any], second: dict[str, Any]) -> dict[str, list[Any]]:
+    """The :data:`PROVENANCE` lists of two ``sweep.json`` objects joined: ``first``'s entries,
+    then ``second``'s that ``first`` lacks."""
+    merged = {}
+    for key in PROVENANCE:
+        both = list(first.get(key, []))
+        both += [v for v in second.get(key, []) if v not in both]
+        merged[key] = both
+    return merged
+
+
+def records_by_unit(records: list[dict[str, Any]]) -> dict[tuple[int, int, int], list[dict]]:
+    """``records`` grouped by unit (figure, Garnet, data set), in their order."""
+    by: dict[tuple[int, int, int], list[dict[str, Any]]] = {}
+    for r in records:
+        by.setdefault((r["figure"], r["garnet"], r["dataset"]), []).append(r)
+    return by
+
+
+def check_record_hashes(records: list[dict[str, Any]], expected: str, where: Path) -> None:
+    """:class:`CorruptResults` naming ``where`` when a record is not of sweep ``expected``
+    (or names no sweep)."""
+    for r in records:
+        if r.get("config_hash") != expected:
+            raise CorruptResults(
+                f"{where}: a record of sweep {r.get('config_hash')}, not {expected}: another "
+                "sweep's records"
+            )
 
 
 class ResultStore:
@@ -616,10 +651,11 @@ class ResultStore:
         now = numeric_environment()
         if environments and now not in environments:
             print(
-                f"warning: {out} holds records made with {_versions(environments[-1])}; this is "
-                f"{_versions(now)}. Boosted RCAL's trees (and the last digits of other numbers) "
-                "may differ; resume with the versions and CPU of the records to keep them one "
-                "computation",
+                f"warning: {out} holds records made with "
+                f"{describe_environment(environments[-1])}; this is "
+                f"{describe_environment(now)}. Boosted RCAL's trees (and the last digits of "
+                "other numbers) may differ; resume with the versions and CPU of the records to "
+                "keep them one computation",
                 file=sys.stderr,
             )
         if now not in environments:
