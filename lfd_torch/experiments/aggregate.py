@@ -91,6 +91,8 @@ BOOTSTRAP_SAMPLES = 2000
 CI_LEVEL = 0.95
 
 _MARKERS = ("o", "s", "^", "v", "D", "P", "X", "*", "h", "<", ">")
+# the lines beyond the nine algorithms (CSI+PRIOR, ...): colours outside matplotlib's ten
+_EXTRA_COLOURS = ("black", "darkgoldenrod", "teal", "crimson", "indigo", "olivedrab")
 
 
 # ----------------------------------------------------------------------------------------- input
@@ -355,12 +357,20 @@ def coverage(rows: Sequence[dict[str, Any]]) -> dict[int, tuple[int, int, int]]:
 
 
 def line_style(algo: str, algos: Sequence[str]) -> dict[str, str]:
-    """The colour and marker of ``algo`` in every figure: by its place in ``ALGORITHMS``, then
-    (an extra line) by its place among the extra lines of ``algos``, so that two lines of one
-    plot never share both."""
+    """The colour, marker and line style of ``algo`` in every figure: an algorithm by its place
+    in ``ALGORITHMS`` (matplotlib's ten colours, solid); an extra line by its place among the
+    extra lines of ``algos`` (colours of their own, dashed), so that no two lines of a plot
+    with up to six extra lines share a colour."""
     extras = [a for a in algos if a not in ALGORITHMS]
-    k = ALGORITHMS.index(algo) if algo in ALGORITHMS else len(ALGORITHMS) + extras.index(algo)
-    return {"color": f"C{k % 10}", "marker": _MARKERS[k % len(_MARKERS)]}
+    if algo in ALGORITHMS:
+        k = ALGORITHMS.index(algo)
+        return {"color": f"C{k % 10}", "marker": _MARKERS[k % len(_MARKERS)], "linestyle": "-"}
+    j = extras.index(algo)
+    return {
+        "color": _EXTRA_COLOURS[j % len(_EXTRA_COLOURS)],
+        "marker": _MARKERS[(len(ALGORITHMS) + j) % len(_MARKERS)],
+        "linestyle": "--",
+    }
 
 
 def h_axis(ax: Any, h_all: Sequence[int], ylabel: str, title: str, fontsize: int) -> None:
@@ -407,11 +417,12 @@ def plot_figure(rows: Sequence[dict[str, Any]], figure: int, path: PathLike) -> 
             linewidth=0,
         )
         ax_s.plot(h, [r["std_A"] for r in pts], label=algo, **style)
+    fig.suptitle(title, fontsize=11)
     for ax, panel, ylabel in (
         (ax_t, "(a) performance", "T (normalized error)"),
         (ax_s, "(b) standard deviation", "std_A"),
     ):
-        h_axis(ax, h_all, ylabel, f"{title}: {panel}", fontsize=10)
+        h_axis(ax, h_all, ylabel, panel, fontsize=10)
     ax_s.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)

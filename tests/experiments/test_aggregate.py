@@ -185,6 +185,18 @@ def test_plot_figure_writes_png(tmp_path: Path) -> None:
         A.plot_figure(A.summarize(recs), 9, tmp_path / "fig9.png")
 
 
+def test_line_styles_never_share_a_colour_with_the_extra_lines() -> None:
+    from lfd_torch.experiments.figures import ALGORITHMS
+
+    algos = [*ALGORITHMS, "CSI+state-only", "CSI-linear+state-only", "RCAL+state-only:3"]
+    styles = [A.line_style(a, algos) for a in algos]
+    assert len({s["color"] for s in styles}) == len(algos)
+    assert len({(s["color"], s["marker"]) for s in styles}) == len(algos)
+    assert [s["linestyle"] for s in styles] == ["-"] * len(ALGORITHMS) + ["--"] * 3
+    # an algorithm keeps its style whatever else the plot holds
+    assert A.line_style("SCIRL", ["SCIRL"]) == A.line_style("SCIRL", algos)
+
+
 def test_write_all(tmp_path: Path) -> None:
     recs = grid("CSI", [[0.1, 0.2]]) + [
         {**r, "figure": 9, "setting": 3} for r in grid("SCIRL", [[0.3]])
