@@ -87,7 +87,8 @@ class TrainConfig:
         metadata={
             "help": "a reward prior added to RCAL (and CSI's RCAL step) as NAME[:WEIGHT], "
             "repeatable: l1 (RCAL's own: l1:W is --lam W), state-only (weight 10 when left "
-            "out), l2 (1), or module:Class for a RewardConstraint of your own (1)"
+            "out), state-only-pairs (10), l2 (1), or module:Class for a RewardConstraint of "
+            "your own (1)"
         },
     )
     csi_score: CSIScore = _f("rcal", "CSI step 1: the score learner", choices=get_args(CSIScore))
@@ -136,7 +137,8 @@ class TrainConfig:
     threads: int = _f(
         1,
         "torch's CPU threads for the run (0: torch's default, one a core). One is the fastest "
-        "measured for these problem sizes, and several slow down badly on a busy machine",
+        "measured for these problem sizes, and several slow down badly on a busy machine "
+        "(default 1)",
     )
     out: str | None = _f(None, "run directory (default runs/{env}__{algo}__{seed}__{time})")
     force: bool = _f(False, "replace --out if it exists (once the new run is complete)")

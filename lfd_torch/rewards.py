@@ -31,6 +31,7 @@ from lfd_torch.scores import MLPScore
 __all__ = [
     "RL_EXTRA_MESSAGE",
     "DQN_HYPERPARAMS",
+    "dqn_steps",
     "LearnedReward",
     "RewardNetwork",
     "InverseBellmanReward",
@@ -321,6 +322,14 @@ class LearnedReward(gymnasium.Wrapper):
         return obs, reward, terminated, truncated, {**info, "true_reward": true_reward}
 
 
+def dqn_steps(task: str, steps: int | None = None) -> int:
+    """The environment steps :func:`reoptimise` trains DQN for: ``steps``, else rl-zoo3's
+    ``n_timesteps`` for ``task`` (CartPole's for a task it has none for)."""
+    if steps is not None:
+        return int(steps)
+    return int(DQN_HYPERPARAMS.get(task, DQN_HYPERPARAMS["CartPole-v1"])["n_timesteps"])
+
+
 def reoptimise(
     make_env: Any,
     model: AnyReward,
@@ -340,8 +349,8 @@ def reoptimise(
     except ImportError as err:
         raise ImportError(RL_EXTRA_MESSAGE) from err
     hp = dict(DQN_HYPERPARAMS.get(task, DQN_HYPERPARAMS["CartPole-v1"]))
-    zoo_steps = int(hp.pop("n_timesteps"))
-    total = zoo_steps if steps is None else int(steps)
+    hp.pop("n_timesteps")
+    total = dqn_steps(task, steps)
     net_arch = hp.pop("net_arch")
     if gamma is not None:
         hp["gamma"] = gamma

@@ -491,7 +491,7 @@ def make_trainer(
         what = "--score boosted" if cfg.score == "boosted" else f"--algo {cfg.algo}"
         raise UsageError(
             f"{what} needs integer states (a tabular env); {cfg.env} observes vectors: use "
-            "--algo classif, rcal or tree with --score mlp or linear"
+            "--algo classif, rcal, csi or tree with --score mlp or linear"
         )
 
     common: dict[str, Any] = {
@@ -884,12 +884,25 @@ def eval_seed(cfg: TrainConfig) -> int:
     return 1_000_000 + cfg.seed if cfg.eval_seed is None else cfg.eval_seed
 
 
+def resolved_reoptimise(cfg: TrainConfig, problem: Problem) -> dict[str, Any]:
+    """``reoptimise`` and ``rl_steps`` as the run uses them, for a run that learns a reward on
+    an env (CSI; or any run given ``--reoptimise``): whether DQN re-optimises it and for how many
+    steps (rl-zoo3's for the task unless ``--rl-steps``). Other runs keep the flags as given."""
+    if cfg.algo != "csi" and cfg.reoptimise is None:
+        return {}
+    if not reoptimises(cfg, problem):
+        return {"reoptimise": False}
+    from lfd_torch.rewards import dqn_steps
+
+    return {"reoptimise": True, "rl_steps": dqn_steps(cfg.env, cfg.rl_steps)}
+
+
 def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
     """``cfg`` with the defaults the run chose written out (``config.json``): the run directory,
     the optimiser, its steps and ``lr``, RCAL's lambda, the evaluation seed, the activation and
-    the observation scaling (the task's, :func:`task_defaults`) and, for CSI, the head
-    (``logdir`` None stays None: the run directory, wherever it is). Fed back with another
-    ``out`` it reproduces the run."""
+    the observation scaling (the task's, :func:`task_defaults`) and, for CSI, the head and
+    whether DQN re-optimises the reward, for how many steps (``logdir`` None stays None: the
+    run directory, wherever it is). Fed back with another ``out`` it reproduces the run."""
     return dataclasses.replace(
         cfg,
         out=str(out),
@@ -901,6 +914,7 @@ def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
         ),
         eval_seed=eval_seed(cfg) if problem.env is not None else cfg.eval_seed,
         csi_head=csi_head(cfg, problem) if cfg.algo == "csi" else cfg.csi_head,
+        **resolved_reoptimise(cfg, problem),
         activation=mlp_activation(cfg),
         normalize_obs=normalizes_obs(cfg),
     )

@@ -183,6 +183,8 @@ def test_reoptimise_reports_the_agents_true_return(demos: Path, tmp_path: Path) 
     # a CartPole episode lasts at least 8 steps and at most 500, one reward point each
     assert 8 <= metrics["reward_return_mean"] <= 500 and metrics["reward_return_std"] >= 0
     assert metrics["rl_seconds"] > 0
+    config = json.loads((out / "config.json").read_text())
+    assert (config["reoptimise"], config["rl_steps"]) == (True, 300)
 
 
 def test_csi_heads_other_than_mlp_are_refused_on_observations(demos: Path, tmp_path, capsys):
@@ -230,6 +232,10 @@ def test_reoptimise_trains_a_second_agent_on_the_changed_dynamics(
     assert train.main(["--demos", str(demos), *FAST, *flags]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert made == [10.0, 2.0]
+    # config.json: the re-optimisation the run chose, with rl-zoo3's steps for the task
+    config = json.loads((out / "config.json").read_text())
+    zoo = rewards.DQN_HYPERPARAMS["CartPole-v1"]["n_timesteps"]
+    assert (config["reoptimise"], config["rl_steps"]) == (True, zoo)
 
     def left_returns(force_mag: float) -> float:
         env = gymnasium.make("CartPole-v1")

@@ -510,6 +510,7 @@ def test_config_json_names_the_defaults_a_csi_run_chose(
         assert rc == 0, err
         config = json.loads((out / "config.json").read_text())
         assert (config["csi_head"], config["lr"], config["out"]) == (head, 1e-2, str(out))
+        assert (config["reoptimise"], config["rl_steps"]) == (False, None)  # scored by its model
 
 
 def test_an_objective_that_becomes_nan_is_one_line_and_leaves_nothing(

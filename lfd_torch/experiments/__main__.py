@@ -45,13 +45,21 @@ from lfd_torch.experiments.runner import (
 
 
 def _ints(text: str, flag: str = "a comma list") -> tuple[int, ...]:
+    """``"5,10,20"`` as integers; an empty list or an empty item (``"5,,10"``) is refused, as a
+    typo that would otherwise run another sweep than the one meant."""
+    items = [x.strip() for x in text.split(",")]
+    if not any(items):
+        raise ValueError(f"{flag} is empty: give a comma list such as 5,10,20")
     out = []
-    for x in text.split(","):
-        if x.strip():
-            try:
-                out.append(int(x))
-            except ValueError:
-                raise ValueError(f"{flag}: {x.strip()!r} is not an integer") from None
+    for x in items:
+        if not x:
+            raise ValueError(
+                f"{flag}: {text!r} has an empty item; give a comma list such as 5,10,20"
+            )
+        try:
+            out.append(int(x))
+        except ValueError:
+            raise ValueError(f"{flag}: {x!r} is not an integer") from None
     return tuple(out)
 
 
@@ -163,7 +171,7 @@ def sweep_from_args(args: argparse.Namespace) -> Sweep:
             raise ValueError("--constraints names nothing")
         base = tuple(values.get("algorithms", ALGORITHMS))
         values["algorithms"] = base + tuple(x for x in constrained_lines(priors) if x not in base)
-    if args.h_grid:
+    if args.h_grid is not None:
         values["h_grid"] = _ints(args.h_grid, "--h-grid")
     for f in dataclasses.fields(Sweep):
         if getattr(args, f.name, None) is not None and f.name not in (
@@ -192,6 +200,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _fail(err)
     suffix = "-transfer" if sweep.transfer else ""
     out = Path(args.out or f"runs/bridging-{args.preset}{suffix}")
+    blocker = next((p for p in (out, *out.parents) if p.exists()), None)
+    if blocker is not None and not blocker.is_dir():
+        return _fail(f"--out {out}: {blocker} is a file, not a directory; give a directory")
     if args.report_only:
         from lfd_torch.experiments.aggregate import load_records, records_file, write_report
         from lfd_torch.experiments.runner import RESULTS

@@ -176,6 +176,9 @@ BAD_ARGUMENTS = [
     (["--l-e", "100000", "--h-grid", "5,200"], "L_E x max(H_E)"),
     (["--n-garnets", "100000", "--n-datasets", "1000"], "units"),
     (["--h-grid", "5,x"], "--h-grid"),
+    (["--h-grid", "5,,10"], "empty item"),  # not the sweep over 5 and 10
+    (["--h-grid", ""], "--h-grid is empty"),  # not the preset's grid
+    (["--figure", ""], "--figure is empty"),
     (["--h-grid", "1"], "H_E"),
     (["--h-grid", "5,5"], "--h-grid"),
     (["--figure", "11"], "figures"),
@@ -195,6 +198,17 @@ def test_a_bad_argument_is_one_line_exit_2_and_writes_nothing(
     assert _cli([*ARGS, *bad, "--out", str(out)]) == 2
     assert named in _one_line(capsys.readouterr().err)
     assert not out.exists()
+
+
+def test_an_out_that_is_a_file_is_refused_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    afile = tmp_path / "afile"
+    afile.write_text("keep me")
+    for out in (afile, afile / "sub"):
+        assert _cli([*ARGS, "--out", str(out)]) == 2
+        assert f"{afile} is a file, not a directory" in _one_line(capsys.readouterr().err)
+    assert afile.read_text() == "keep me"
 
 
 def test_a_bad_argument_fails_in_the_parent_with_no_traceback(tmp_path: Path) -> None:
