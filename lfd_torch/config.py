@@ -123,6 +123,11 @@ class TrainConfig:
         choices=get_args(Optimizer),
     )
     lr: float | None = _f(None, "step scale (subgradient: 3) or learning rate (adam: 1e-2)")
+    rcal_lr: float | None = _f(
+        None,
+        "Adam's learning rate of RCAL's own steps after its Classif warm start (default: a "
+        "tenth of --lr, 1e-3 for Adam's default; the subgradient takes --lr in both phases)",
+    )
     weight_decay: float | None = _f(
         None, "Adam's decoupled weight decay (default: 1.0 for --score mlp, none for linear)"
     )

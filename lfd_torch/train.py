@@ -560,7 +560,13 @@ def make_trainer(
             return T.ClassifTrainer(score=score, **optim, **common)
         warm = step1 if cfg.algo == "rcal" else None
         return T.RCALTrainer(
-            score=score, lam=lam, extra_constraints=extra, warm_start=warm, **optim, **common
+            score=score,
+            lam=lam,
+            extra_constraints=extra,
+            warm_start=warm,
+            finetune_lr=rcal_lr(cfg),
+            **optim,
+            **common,
         )
 
     if cfg.algo in ("classif", "rcal"):
@@ -877,6 +883,22 @@ def resolved_optim(cfg: TrainConfig) -> dict[str, Any]:
     }
 
 
+def runs_rcal_loop(cfg: TrainConfig) -> bool:
+    """Whether the run trains RCAL's torch loop (RCAL, or CSI's RCAL step; not boosted)."""
+    rcal = cfg.algo == "rcal" or (cfg.algo == "csi" and cfg.csi_score == "rcal")
+    return rcal and cfg.score != "boosted"
+
+
+def rcal_lr(cfg: TrainConfig) -> float | None:
+    """Adam's learning rate of RCAL's own steps: ``--rcal-lr``, else a tenth of the run's
+    ``lr`` (:meth:`lfd_torch.trainers.RCALTrainer.loop_lr`); None for the subgradient, which
+    takes ``lr`` in both phases, and for runs without RCAL's loop."""
+    optim = resolved_optim(cfg)
+    if not runs_rcal_loop(cfg) or optim["optimizer"] != "adam":
+        return None
+    return optim["lr"] / 10 if cfg.rcal_lr is None else cfg.rcal_lr
+
+
 def eval_seed(cfg: TrainConfig) -> int:
     """The reset seed of the first evaluation episode: ``--eval-seed``, else 1,000,000 +
     ``--seed``, far from the seeds that drew the training data (small integers and the
@@ -912,6 +934,7 @@ def resolve(cfg: TrainConfig, problem: Problem, out: Path) -> TrainConfig:
         constraint=type(cfg.constraint)(
             c for c in cfg.constraint if _split_constraint(c)[0] != "l1"
         ),
+        rcal_lr=rcal_lr(cfg),
         eval_seed=eval_seed(cfg) if problem.env is not None else cfg.eval_seed,
         csi_head=csi_head(cfg, problem) if cfg.algo == "csi" else cfg.csi_head,
         **resolved_reoptimise(cfg, problem),
@@ -974,7 +997,15 @@ def _duration(seconds: float) -> str:
 
 def check_config(cfg: TrainConfig) -> None:
     """Refuse flags that cannot make a run, before any work (one line each)."""
-    for name in ("gamma", "lam", "lr", "weight_decay", "transfer_gamma", "expert_return"):
+    for name in (
+        "gamma",
+        "lam",
+        "lr",
+        "rcal_lr",
+        "weight_decay",
+        "transfer_gamma",
+        "expert_return",
+    ):
         value = getattr(cfg, name)
         if value is not None and not np.isfinite(value):
             raise UsageError(f"--{name.replace('_', '-')} {value}: must be a finite number")
@@ -990,6 +1021,18 @@ def check_config(cfg: TrainConfig) -> None:
         )
     if cfg.lr is not None and cfg.lr > 1e6:
         raise UsageError(f"--lr {cfg.lr}: too large for a step size (at most 1e6)")
+    if cfg.rcal_lr is not None and not 0 < cfg.rcal_lr <= 1e6:
+        raise UsageError(f"--rcal-lr {cfg.rcal_lr}: must be > 0 and at most 1e6")
+    if cfg.rcal_lr is not None and not runs_rcal_loop(cfg):
+        raise UsageError(
+            f"--rcal-lr {cfg.rcal_lr}: applies to RCAL's torch loop (--algo rcal, or csi with "
+            "--csi-score rcal; not --score boosted)"
+        )
+    if cfg.rcal_lr is not None and resolved_optim(cfg)["optimizer"] != "adam":
+        raise UsageError(
+            f"--rcal-lr {cfg.rcal_lr}: is Adam's; the subgradient optimiser takes --lr in both "
+            "of RCAL's phases"
+        )
     if cfg.seed < 0:
         raise UsageError(f"--seed {cfg.seed}: must be >= 0 (numpy takes no negative seeds)")
     if cfg.eval_seed is not None and cfg.eval_seed < 0:

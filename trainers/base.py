@@ -95,9 +95,10 @@ LINEAR_DEFAULTS = OptimDefaults("subgradient", 300)
 which reproduces the paper's numbers."""
 
 NEURAL_DEFAULTS = OptimDefaults("adam", 300, weight_decay=1.0)
-"""MLP Q-networks: Adam (lr 1e-2) with decoupled weight decay 1.0 (AdamW), 300 full-batch
-steps. Chosen on the control-task benchmark (docs/control.md): without weight decay MLP RCAL
-from one CartPole episode reached a normalised score of 0.73, with it 0.97."""
+"""MLP Q-networks: Adam (lr 1e-2; RCAL's own steps after its warm start 1e-3,
+:meth:`~lfd_torch.trainers.RCALTrainer.loop_lr`) with decoupled weight decay 1.0 (AdamW), 300
+full-batch steps. Chosen on the control-task benchmark (docs/control.md): without weight decay
+MLP RCAL from one CartPole episode reached a normalised score of 0.73, with it 0.97."""
 
 
 def optim_defaults(score: nn.Module | None) -> OptimDefaults:
@@ -502,8 +503,13 @@ class GradientTrainer(Trainer):
             for k, v in getattr(self, "penalties", {}).items()
         }
 
+    def loop_lr(self) -> float:
+        """The step scale or learning rate of this trainer's torch loop: ``lr``, else the
+        optimiser's default (:func:`default_lr`)."""
+        return default_lr(self.optimizer) if self.lr is None else self.lr
+
     def _make_optimizer(self, params: list[Tensor]) -> torch.optim.Optimizer:
-        lr = default_lr(self.optimizer) if self.lr is None else self.lr
+        lr = self.loop_lr()
         if self.optimizer == "adam":
             if self.weight_decay > 0:
                 return torch.optim.AdamW(params, lr=lr, weight_decay=self.weight_decay)
