@@ -355,9 +355,11 @@ def protocol(method: str, args: argparse.Namespace, eval_seed: int) -> dict[str,
 
 
 def hardware() -> str:
+    from lfd_torch.experiments.runner import cpu_name
+
     device = "CUDA" if torch.cuda.is_available() else "CPU"
     return (
-        f"{os.cpu_count()} CPU cores ({platform.machine()}), torch {torch.__version__} {device}, "
+        f"{os.cpu_count()} CPU cores ({cpu_name()}), torch {torch.__version__} {device}, "
         f"{torch.get_num_threads()} torch thread(s)"
     )
 
