@@ -126,7 +126,9 @@ class TrainConfig:
     rcal_lr: float | None = _f(
         None,
         "Adam's learning rate of RCAL's own steps after its Classif warm start (default: a "
-        "tenth of --lr, 1e-3 for Adam's default; the subgradient takes --lr in both phases)",
+        "tenth of --lr, 1e-3 for Adam's default; the subgradient takes --lr in both phases, and "
+        "runs without RCAL's Adam loop ignore it, as they do --lam; config.json records it as "
+        "used, or null)",
     )
     weight_decay: float | None = _f(
         None, "Adam's decoupled weight decay (default: 1.0 for --score mlp, none for linear)"

@@ -1023,16 +1023,6 @@ def check_config(cfg: TrainConfig) -> None:
         raise UsageError(f"--lr {cfg.lr}: too large for a step size (at most 1e6)")
     if cfg.rcal_lr is not None and not 0 < cfg.rcal_lr <= 1e6:
         raise UsageError(f"--rcal-lr {cfg.rcal_lr}: must be > 0 and at most 1e6")
-    if cfg.rcal_lr is not None and not runs_rcal_loop(cfg):
-        raise UsageError(
-            f"--rcal-lr {cfg.rcal_lr}: applies to RCAL's torch loop (--algo rcal, or csi with "
-            "--csi-score rcal; not --score boosted)"
-        )
-    if cfg.rcal_lr is not None and resolved_optim(cfg)["optimizer"] != "adam":
-        raise UsageError(
-            f"--rcal-lr {cfg.rcal_lr}: is Adam's; the subgradient optimiser takes --lr in both "
-            "of RCAL's phases"
-        )
     if cfg.seed < 0:
         raise UsageError(f"--seed {cfg.seed}: must be >= 0 (numpy takes no negative seeds)")
     if cfg.eval_seed is not None and cfg.eval_seed < 0:

@@ -253,8 +253,9 @@ def bc_available() -> bool:
 
 def eval_settings(task: str, demos: str, seed: int, args: argparse.Namespace) -> dict[str, Any]:
     """The first evaluation seed and the device of the lfd runs (``--lfd-flags`` included:
-    ``--eval-seed`` and ``--device`` apply to BC too)."""
-    cfg = lfd_config(task, demos, "classif", seed, args)
+    ``--eval-seed`` and ``--device`` apply to BC too). Read from an RCAL config: it takes
+    every flag Classif takes and RCAL's own (``--lam``, ``--rcal-lr``, ``--constraint``)."""
+    cfg = lfd_config(task, demos, "rcal", seed, args)
     return {"eval_seed": train.eval_seed(cfg), "device": cfg.device}
 
 
@@ -439,7 +440,7 @@ def run_all(args: argparse.Namespace, command: str) -> list[dict[str, Any]]:
                 continue
             for seed in args.seeds:
                 sel = select(data, setting, seed)
-                first_eval = train.eval_seed(lfd_config(task, "demos.npz", "classif", seed, args))
+                first_eval = train.eval_seed(lfd_config(task, "demos.npz", "rcal", seed, args))
                 todo = []
                 for method in methods:
                     key = (task, setting.label, seed, method)

@@ -377,9 +377,6 @@ def test_demo_episodes_keeps_the_first_trajectories(demos: Path, capsys) -> None
         (["--lr", "1e300"], r"--lr 1e\+300: too large for a step size"),
         (["--rcal-lr", "0"], r"--rcal-lr 0.0: must be > 0"),
         (["--rcal-lr", "nan"], r"--rcal-lr nan: must be a finite number"),
-        (["--rcal-lr", "1e-3"], r"--rcal-lr 0.001: is Adam's"),  # linear: the subgradient
-        (["--rcal-lr", "1e-3", "--algo", "classif"], r"applies to RCAL's torch loop"),
-        (["--rcal-lr", "1e-3", "--score", "boosted"], r"applies to RCAL's torch loop"),
     ],
 )
 def test_bad_numbers_exit_2_before_any_work(flags, pattern, tmp_path: Path, capsys) -> None:

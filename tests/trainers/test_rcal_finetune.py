@@ -87,6 +87,8 @@ def test_config_json_records_the_rate_of_rcal_s_own_steps(tmp_path: Path) -> Non
         "mlp-lr": (["--score", "mlp", "--lr", "0.02"], 2e-3),
         "mlp-given": (["--score", "mlp", "--rcal-lr", "0.004"], 0.004),
         "linear": ([], None),  # the subgradient: --lr in both phases
+        "linear-given": (["--rcal-lr", "0.004"], None),  # ignored there, as --lam by Classif
+        "classif-given": (["--algo", "classif", "--score", "mlp", "--rcal-lr", "0.004"], None),
     }
     for name, (flags, expected) in runs.items():
         out = tmp_path / name
