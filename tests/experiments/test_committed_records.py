@@ -95,3 +95,19 @@ def test_a_committed_unit_recomputes(folder: str, unit: tuple, lines: int) -> No
                 )
             compared += 1
     assert compared >= len(stored)  # at least one field a record
+
+
+@pytest.mark.parametrize("folder", ["paper-v1", "paper"])
+def test_a_committed_report_is_what_its_records_compute(folder: str, tmp_path: Path) -> None:
+    """``summary.csv`` and ``claims.md`` of a committed run are what ``summarize`` and
+    ``check_claims`` make of its records now (never edited by hand; a report that lags its
+    records, e.g. parts added without a rewrite, fails here)."""
+    from lfd_torch.experiments import aggregate as A
+
+    runs = ROOT / "docs" / "figures" / folder
+    files = sorted((runs / "parts").glob("fig*-g*.jsonl.gz")) or [runs / "results.jsonl.gz"]
+    rows = A.summarize([r for path in files for r in load_records(path)])
+    summary = A.write_summary_csv(rows, tmp_path / "summary.csv")
+    claims = A.write_claims_md(A.check_claims(rows), tmp_path / "claims.md", A.coverage(rows))
+    assert summary.read_text() == (runs / "summary.csv").read_text()
+    assert claims.read_text() == (runs / "claims.md").read_text()
