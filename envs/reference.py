@@ -30,13 +30,15 @@ MLP_TASK_DEFAULTS: dict[str, dict[str, object]] = {
     "MountainCar-v0": {"activation": "tanh", "normalize_obs": True},
     "LunarLander-v3": {"activation": "tanh", "normalize_obs": True},
 }
-"""Task id -> the settings an ``--score mlp`` run of ``python -m lfd_torch.train`` takes when
-their flags are left out (``activation``, ``normalize_obs``; an explicit flag wins, and
+"""Task id -> the settings an ``--score mlp`` run of ``python -m lfd_torch.train`` takes when their
+flags are left out (``activation``, ``normalize_obs``; an explicit flag wins, and
 ``config.json`` records what the run used). Chosen on the control benchmark's seeds 0-4 and
-confirmed on seeds 5-9 (docs/control.md). From one expert episode, RCAL-MLP with tanh on
-standardised observations scored, on seeds 0-4 then 5-9: LunarLander-v3 0.912 and 0.928 (ReLU on
-raw observations 0.543 and 0.615, behaviour cloning 0.517 and 0.438); MountainCar-v0 0.769 and
-0.825 (ReLU 0.727 and 0.696, behaviour cloning 0.786 and 0.700). On CartPole-v1, tanh on raw
-observations scored 0.949 and 1.000 (ReLU 0.939 and 0.990), and from one episode with every 20th
-transition kept 0.688 and 0.673 (ReLU 0.522 and 0.030); standardising its observations lowered
-both. A task not listed takes ReLU on raw observations."""
+confirmed on seeds 5-9 (docs/control.md), with RCAL's own steps at the warm start's rate
+(``--rcal-lr 0.01``; the default rate's numbers are in docs/control.md). From one expert
+episode, RCAL-MLP with tanh on standardised observations scored, on seeds 0-4 then 5-9:
+LunarLander-v3 0.912 and 0.928 (ReLU on raw observations 0.543 and 0.615, behaviour cloning
+0.517 and 0.438); MountainCar-v0 0.769 and 0.825 (ReLU 0.727 and 0.696, behaviour cloning 0.786
+and 0.700). On CartPole-v1, tanh on raw observations scored 0.949 and 1.000 (ReLU 0.939 and
+0.990), and from one episode with every 20th transition kept 0.688 and 0.673 (ReLU 0.522 and
+0.030); standardising its observations lowered both. A task not listed takes ReLU on raw
+observations."""

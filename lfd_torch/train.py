@@ -144,7 +144,8 @@ MLP_LAM_DEFAULT = 0.01
 """RCAL's lambda for ``--score mlp``. Chosen on the control-task benchmark (docs/control.md):
 with 0.1 the penalty over D_NE flattens the Q-network where there is no expert data, and
 RCAL-MLP (ReLU, raw observations) scored 0.004 from one LunarLander episode (0.54 with 0.01);
-over the benchmark's 13 settings the mean normalised score went from 0.76 to 0.86."""
+over the benchmark's 13 settings the mean normalised score went from 0.76 to 0.86 (measured with
+RCAL's own steps at the warm start's rate, ``--rcal-lr 0.01``)."""
 
 
 def default_lam(cfg: TrainConfig) -> float:
@@ -912,7 +913,9 @@ def resolved_reoptimise(cfg: TrainConfig, problem: Problem) -> dict[str, Any]:
     steps (rl-zoo3's for the task unless ``--rl-steps``). Other runs keep the flags as given."""
     if cfg.algo != "csi" and cfg.reoptimise is None:
         return {}
-    if not reoptimises(cfg, problem):
+    if not reoptimises(cfg, problem) or problem.obs_dim is None:
+        # only CSI on vector observations learns a reward model for DQN (a tabular env's
+        # reward is a table, scored with no agent)
         return {"reoptimise": False}
     from lfd_torch.rewards import dqn_steps
 

@@ -210,6 +210,17 @@ def stored_mlp_settings(record: dict[str, Any]) -> tuple[str, bool]:
     return config.get("activation") or "relu", bool(config.get("normalize_obs") or False)
 
 
+def stored_rcal_lr(record: dict[str, Any]) -> float | None:
+    """The learning rate of RCAL's own steps in a stored lfd record: its ``lfd_config``'s
+    ``rcal_lr``; a record without one (made before the rate had its own default) took its
+    ``lr`` in both phases. None for Classif."""
+    if record.get("method") != "rcal":
+        return None
+    config = record.get("lfd_config", {})
+    rate = config.get("rcal_lr")
+    return float(rate if rate is not None else config.get("lr", 1e-2))
+
+
 def resolved_optim(cfg: Any) -> dict[str, Any]:
     """The optimiser settings an lfd run uses (``train.resolved_optim``: a dict in newer
     lfd_torch, an ``(optimizer, steps, lr)`` tuple before)."""
@@ -228,6 +239,7 @@ def run_lfd(
     problem.env.close()
     config = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("demos", "out")}
     config.update(resolved_optim(cfg))
+    config["rcal_lr"] = train.rcal_lr(cfg)  # RCAL's own steps (None for Classif)
     config["activation"], config["normalize_obs"] = mlp_settings(cfg)
     return {
         "lfd_config": config,  # every TrainConfig field, the defaults the run chose written out
@@ -455,6 +467,12 @@ def run_all(args: argparse.Namespace, command: str) -> list[dict[str, Any]]:
                                 f"{records_path} holds {key} run with activation, normalize_obs "
                                 f"= {stored_mlp_settings(old)}; these flags and the task's "
                                 f"defaults give {mlp_settings(cfg)}: write to another --out"
+                            )
+                        if stored_rcal_lr(old) != train.rcal_lr(cfg):
+                            raise BenchError(
+                                f"{records_path} holds {key} run with RCAL's own steps at "
+                                f"{stored_rcal_lr(old)}; these flags give {train.rcal_lr(cfg)} "
+                                "(--rcal-lr): write to another --out"
                             )
                     if old["data_sha256"] != sel.sha256 or old["protocol"] != now:
                         raise BenchError(

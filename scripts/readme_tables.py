@@ -8,7 +8,8 @@ Every line the records hold gets a column (the nine algorithms, then lines such 
 ``CSI+state-only``).
 
 ``--compare OLD`` puts a second sweep beside the first: each cell reads ``new (old)``, and the
-claims become one row per part with both results, the parts whose result changed marked.
+claims become one row per part of the first with the second's result for the same test (the
+same text: part ids follow the figures present), the parts whose result changed marked.
 
     python scripts/readme_tables.py runs/bridging-paper
     python scripts/readme_tables.py runs/bridging-paper --compare docs/figures/paper-v1
@@ -75,11 +76,13 @@ def _claims_table(new: list[dict[str, Any]], old: list[dict[str, Any]] | None) -
     if old is None:
         out = ["| claim | verdict |", "|---|---|"]
         return out + [f"| {c['id']}. {c['claim'].split(':')[0]} | {c['verdict']} |" for c in new]
-    before = {p["id"]: p for c in old for p in c["parts"]}
+    # paired by what a part tests, which names its figure: claim 5 numbers its parts by the
+    # figures present, so the same id can test another figure in the other sweep
+    before = {p["part"]: p for c in old for p in c["parts"]}
     out = ["| part | test | new | old |", "|---|---|---|---|"]
     for c in new:
         for p in c["parts"]:
-            was = before.get(p["id"])
+            was = before.get(p["part"])
             now, then = _result(p), ("" if was is None else _result(was))
             mark = "**" if was is not None and was["holds"] != p["holds"] else ""
             out.append(f"| {p['id']} | {p['part']} | {mark}{now}{mark} | {then} |")

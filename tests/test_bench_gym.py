@@ -124,6 +124,19 @@ def test_bench_gym_records_report_and_resume(
         assert f"activation, normalize_obs = {stored}" in capsys.readouterr().err
     assert len(read(out)) == len(rows)
 
+    # RCAL's own steps: the rate the run used is recorded, and records made at another rate
+    # (or before the rate had its own default: they took lr in both phases) are refused
+    rcal = next(r for r in rows if r["method"] == "rcal")
+    assert rcal["lfd_config"]["rcal_lr"] == pytest.approx(1e-3)
+    assert bench.stored_rcal_lr(rcal) == pytest.approx(1e-3)
+    legacy = {**rcal, "lfd_config": {**rcal["lfd_config"], "rcal_lr": None}}
+    assert bench.stored_rcal_lr(legacy) == rcal["lfd_config"]["lr"] == pytest.approx(1e-2)
+    assert bench.stored_rcal_lr(next(r for r in rows if r["method"] == "classif")) is None
+    bench.write_records(out / "gym.jsonl.gz", [legacy if r is rcal else r for r in rows])
+    assert bench.main(argv(experts, out)) == 2
+    assert "RCAL's own steps at 0.01; these flags give 0.001" in capsys.readouterr().err
+    bench.write_records(out / "gym.jsonl.gz", rows)
+
     # --report-only rebuilds the report from the records alone
     (out / "gym.md").unlink()
     assert bench.main(["--out", str(out), "--report-only"]) == 0

@@ -52,3 +52,23 @@ def test_claims_table_marks_the_parts_whose_result_changed() -> None:
         "| 3.3 | test 3 | **not tested** | fails |",
     ]
     assert tables._claims_table(claims(True), None)[2] == "| 3. c | v |"
+
+
+def test_claims_are_paired_by_what_they_test_not_by_their_ids() -> None:
+    """Claim 5 numbers its parts by the figures present: 5.1 is figure 7's in a sweep without
+    figure 6 and figure 6's in one with it."""
+
+    def claim5(*figures: int, holds: bool) -> list[dict]:
+        parts = [
+            {"id": f"5.{j}", "part": f"fig {f}: faster", "holds": holds, "margin": None}
+            for j, f in enumerate(figures, 1)
+        ]
+        return [{"id": 5, "claim": "c", "verdict": "v", "parts": parts}]
+
+    out = tables._claims_table(claim5(7, 10, holds=True), claim5(6, 7, 10, holds=False))
+    assert out[2:] == [
+        "| 5.1 | fig 7: faster | **holds** | fails |",
+        "| 5.2 | fig 10: faster | **holds** | fails |",
+    ]
+    alone = tables._claims_table(claim5(9, holds=True), claim5(7, holds=True))
+    assert alone[2:] == ["| 5.1 | fig 9: faster | holds |  |"]  # no such test in the old sweep

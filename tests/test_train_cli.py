@@ -165,6 +165,17 @@ def test_own_demonstrations_on_an_env_without_a_model(
     assert "return_mean" in metrics and "T" not in metrics
     assert metrics["return_mean"] == 1.0  # the imitated path reaches the goal every time
     assert "return=" in out and "(d=" not in out  # no Garnet size for another env
+    # CSI there learns a reward table (no reward model for DQN): config.json says DQN did not
+    # run, and fed back it trains the same run
+    flags = ["--env", "FrozenLake-v1", "--env-kwargs", '{"is_slippery": false}']
+    flags += ["--demos", str(tmp_path / "fl.npz"), "--algo", "csi", "--eval-episodes", "3"]
+    rc, _, err = _run([*flags, "--out", str(tmp_path / "csi"), *FAST], capsys)
+    assert rc == 0, err
+    config = json.loads((tmp_path / "csi" / "config.json").read_text())
+    assert (config["reoptimise"], config["rl_steps"]) == (False, None)
+    again = train.run(train.TrainConfig(**{**config, "out": str(tmp_path / "csi2")}))
+    first = json.loads((tmp_path / "csi" / "metrics.json").read_text())
+    assert again["return_mean"] == first["return_mean"] and "reward_return_mean" not in first
     rc, _, err = _run(
         ["--env", "FrozenLake-v1", "--env-kwargs", "[1]", "--demos", str(tmp_path / "fl.npz")],
         capsys,

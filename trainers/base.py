@@ -98,7 +98,8 @@ NEURAL_DEFAULTS = OptimDefaults("adam", 300, weight_decay=1.0)
 """MLP Q-networks: Adam (lr 1e-2; RCAL's own steps after its warm start 1e-3,
 :meth:`~lfd_torch.trainers.RCALTrainer.loop_lr`) with decoupled weight decay 1.0 (AdamW), 300
 full-batch steps. Chosen on the control-task benchmark (docs/control.md): without weight decay
-MLP RCAL from one CartPole episode reached a normalised score of 0.73, with it 0.97."""
+MLP RCAL from one CartPole episode reached a normalised score of 0.73, with it 0.97 (both with
+RCAL's own steps at 1e-2, ``--rcal-lr 0.01``)."""
 
 
 def optim_defaults(score: nn.Module | None) -> OptimDefaults:

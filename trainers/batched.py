@@ -47,7 +47,7 @@ from lfd_torch.data import Batch
 from lfd_torch.features import TabularFeatures
 from lfd_torch.mdp import TabularMDP, j_star
 from lfd_torch.scores import LinearScore
-from lfd_torch.trainers.base import FitResult, GradientTrainer, Trainer, _Run, default_lr
+from lfd_torch.trainers.base import FitResult, GradientTrainer, Trainer, _Run
 from lfd_torch.trainers.classif import ClassifTrainer
 from lfd_torch.trainers.constraints import L1Sparsity, L2Reward, StateOnlyReward
 from lfd_torch.trainers.rcal import RCALTrainer
@@ -262,7 +262,7 @@ class _Program:
         ]
         self.mdp = run0.mdp
         self.steps = first.gradient_steps()
-        self.scale = default_lr("subgradient") if first.lr is None else first.lr
+        self.scale = first.loop_lr()  # the subgradient's: lr in both of RCAL's phases
         self.scirl = type(first) is SCIRLTrainer
         # the margin matrix l(a_E, b): margin where b != a_E
         eye = torch.eye(self.n_actions, dtype=torch.float64, device=self.device)

@@ -360,7 +360,7 @@ def _fit_key(cfg: Any, algo: str | None = None) -> str:
     fields = {k: v for k, v in dataclasses.asdict(cfg).items() if not k.startswith("csi_")}
     fields["algo"] = algo or cfg.algo
     if fields["algo"] == "classif":  # RCAL's terms are not Classif's: one Classif fit serves all
-        for name in ("lam", "constraint"):
+        for name in ("lam", "constraint", "rcal_lr"):
             fields.pop(name, None)
     return json.dumps(fields, sort_keys=True, default=str)
 

@@ -100,12 +100,19 @@ def test_a_committed_unit_recomputes(folder: str, unit: tuple, lines: int) -> No
 @pytest.mark.parametrize("folder", ["paper-v1", "paper"])
 def test_a_committed_report_is_what_its_records_compute(folder: str, tmp_path: Path) -> None:
     """``summary.csv`` and ``claims.md`` of a committed run are what ``summarize`` and
-    ``check_claims`` make of its records now (never edited by hand; a report that lags its
-    records, e.g. parts added without a rewrite, fails here)."""
+    ``check_claims`` make of its records now (never edited by hand). A run kept in parts
+    reports its complete figures, those with all ten parts (``parts/README.md``): a figure
+    whose last part lands without a rewrite of the report fails here."""
+    from collections import defaultdict
+
     from lfd_torch.experiments import aggregate as A
 
     runs = ROOT / "docs" / "figures" / folder
-    files = sorted((runs / "parts").glob("fig*-g*.jsonl.gz")) or [runs / "results.jsonl.gz"]
+    by_figure: dict[str, list[Path]] = defaultdict(list)
+    for path in sorted((runs / "parts").glob("fig*-g*.jsonl.gz")):
+        by_figure[path.name.split("-")[0]].append(path)
+    files = [p for parts in by_figure.values() if len(parts) == 10 for p in parts]
+    files = files or [runs / "results.jsonl.gz"]
     rows = A.summarize([r for path in files for r in load_records(path)])
     summary = A.write_summary_csv(rows, tmp_path / "summary.csv")
     claims = A.write_claims_md(A.check_claims(rows), tmp_path / "claims.md", A.coverage(rows))
