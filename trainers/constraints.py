@@ -72,6 +72,12 @@ def _state_indices(batch: Batch, who: str, grouping: str) -> Tensor:
     return states
 
 
+def _sum_and_count(values: Tensor, groups: Tensor, n: int) -> tuple[Tensor, Tensor]:
+    """The sum of ``values`` and their number in each of ``n`` groups (``groups`` indexes them)."""
+    zeros = torch.zeros(n, dtype=values.dtype, device=values.device)
+    return zeros.index_add(0, groups, values), zeros.index_add(0, groups, torch.ones_like(values))
+
+
 class StateOnlyReward(RewardConstraint):
     """Pushes the implied reward towards one that depends on the state only (as R_E does).
 
@@ -86,11 +92,7 @@ class StateOnlyReward(RewardConstraint):
         if mdp is not None:
             return _exact_state_only(r)
         states = _state_indices(batch, "StateOnlyReward", "by state")
-        n = int(states.max()) + 1
-        total = torch.zeros(n, dtype=r.dtype, device=r.device).index_add(0, states, r)
-        count = torch.zeros(n, dtype=r.dtype, device=r.device).index_add(
-            0, states, torch.ones_like(r)
-        )
+        total, count = _sum_and_count(r, states, int(states.max()) + 1)
         return (r - (total / count)[states]).abs().mean()
 
 
@@ -115,11 +117,7 @@ class StateOnlyPairReward(RewardConstraint):
         states = _state_indices(batch, "StateOnlyPairReward", "by state and action")
         actions = batch.transitions.actions
         n_s, n_a = int(states.max()) + 1, batch.n_actions
-        pair = states * n_a + actions
-        total = torch.zeros(n_s * n_a, dtype=r.dtype, device=r.device).index_add(0, pair, r)
-        count = torch.zeros(n_s * n_a, dtype=r.dtype, device=r.device).index_add(
-            0, pair, torch.ones_like(r)
-        )
+        total, count = _sum_and_count(r, states * n_a + actions, n_s * n_a)
         seen = (count > 0).view(n_s, n_a)
         mean_sa = (total / count.clamp(min=1)).view(n_s, n_a)
         per_state = (mean_sa * seen).sum(1) / seen.sum(1).clamp(min=1)
