@@ -894,10 +894,12 @@ def rcal_lr(cfg: TrainConfig) -> float | None:
     """Adam's learning rate of RCAL's own steps: ``--rcal-lr``, else a tenth of the run's
     ``lr`` (:meth:`lfd_torch.trainers.RCALTrainer.loop_lr`); None for the subgradient, which
     takes ``lr`` in both phases, and for runs without RCAL's loop."""
+    from lfd_torch.trainers.rcal import FINETUNE_LR_DIVISOR
+
     optim = resolved_optim(cfg)
     if not runs_rcal_loop(cfg) or optim["optimizer"] != "adam":
         return None
-    return optim["lr"] / 10 if cfg.rcal_lr is None else cfg.rcal_lr
+    return optim["lr"] / FINETUNE_LR_DIVISOR if cfg.rcal_lr is None else cfg.rcal_lr
 
 
 def eval_seed(cfg: TrainConfig) -> int:

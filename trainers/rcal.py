@@ -41,6 +41,11 @@ from lfd_torch.trees import RegressionTreeFitter, predict_tree
 __all__ = ["RCALTrainer", "BoostedRCALTrainer"]
 
 
+FINETUNE_LR_DIVISOR = 10
+"""RCAL's own Adam steps take the warm start's learning rate divided by this when not given
+one (:meth:`RCALTrainer.loop_lr`)."""
+
+
 class RCALTrainer(ClassifTrainer):
     """Large margin + ``lam`` * L1 sparsity of ``J*Q``, warm-started from Classif.
 
@@ -102,7 +107,7 @@ class RCALTrainer(ClassifTrainer):
         lr = super().loop_lr()
         if self.optimizer != "adam":
             return lr
-        return lr / 10 if self.finetune_lr is None else self.finetune_lr
+        return lr / FINETUNE_LR_DIVISOR if self.finetune_lr is None else self.finetune_lr
 
     def build_score(self, batch: Batch, mdp: TabularMDP | None) -> nn.Module:
         self.log_offset = self.classif_steps  # RCAL's own steps follow Classif's in TensorBoard
