@@ -216,9 +216,11 @@ def stored_rcal_lr(record: dict[str, Any]) -> float | None:
     ``lr`` in both phases. None for Classif."""
     if record.get("method") != "rcal":
         return None
+    from lfd_torch.trainers.base import default_lr
+
     config = record.get("lfd_config", {})
     rate = config.get("rcal_lr")
-    return float(rate if rate is not None else config.get("lr", 1e-2))
+    return float(rate if rate is not None else config.get("lr", default_lr("adam")))
 
 
 def resolved_optim(cfg: Any) -> dict[str, Any]:
