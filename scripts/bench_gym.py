@@ -553,12 +553,53 @@ def summarize(rows: Sequence[dict[str, Any]]) -> dict[tuple[str, str, str], dict
     return out
 
 
+def paired(
+    rows: Sequence[dict[str, Any]], method: str, baseline: str
+) -> dict[tuple[str, str], dict[str, float]]:
+    """``{(task, setting): the paired difference method - baseline of the normalised score}``:
+    over the seeds where both ran on the same transitions (``data_sha256``), the mean, the
+    half-width of its 95% Student-t interval (nan below two seeds), the seeds, and the seeds
+    where ``method`` scored at least ``baseline``."""
+    from scipy import stats as scipy_stats  # type: ignore[import-untyped]
+
+    by_key = {record_key(r): r for r in rows}
+    diffs: dict[tuple[str, str], list[float]] = {}
+    for (task, setting, seed, m), r in by_key.items():
+        other = by_key.get((task, setting, seed, baseline))
+        if m != method or other is None:
+            continue
+        if other["data_sha256"] != r["data_sha256"]:
+            raise BenchError(
+                f"{task} N={setting} seed={seed}: {method} and {baseline} learned from different "
+                "transitions (data_sha256 differs); pair records of one benchmark's selections"
+            )
+        diffs.setdefault((task, setting), []).append(
+            float(r["normalized_score"]) - float(other["normalized_score"])
+        )
+    out = {}
+    for key, d in diffs.items():
+        x = np.asarray(d, dtype=np.float64)
+        n = len(x)
+        half = (
+            float(scipy_stats.t.ppf(0.975, n - 1) * x.std(ddof=1) / np.sqrt(n))
+            if n > 1
+            else float("nan")
+        )
+        out[key] = {
+            "mean": float(x.mean()),
+            "half_width": half,
+            "seeds": n,
+            "at_least": int((x >= 0).sum()),
+        }
+    return out
+
+
 def _settings_of(rows: Sequence[dict[str, Any]], task: str) -> list[Setting]:
     found = {Setting(int(r["n_episodes"]), int(r["every"])) for r in rows if r["task"] == task}
     return sorted(found, key=lambda s: (s.x, s.every))
 
 
-def markdown(rows: Sequence[dict[str, Any]]) -> str:
+def markdown(rows: Sequence[dict[str, Any]], pooled_by: str | None = None) -> str:
     stats = summarize(rows)
     tasks = _order(rows, "task", TASKS)
     methods = _order(rows, "method", METHODS)
@@ -591,6 +632,30 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
                     else ["", ""]
                 )
             lines.append("| " + " | ".join(row) + " |")
+    if "bc" in methods and len(methods) > 1:
+        others = [m for m in methods if m != "bc"]
+        lines += [
+            "",
+            "Paired differences against BC (same seed, same transitions): mean of "
+            "`score(method) - score(bc)` over the seeds, ± the half-width of its 95% Student-t "
+            "interval, and in brackets the seeds where the method scored at least BC's.",
+            "",
+            "| task | N | " + " | ".join(f"{m} - bc" for m in others) + " |",
+            "|---|---|" + "---|" * len(others),
+        ]
+        diffs = {m: paired(rows, m, "bc") for m in others}
+        for task in tasks:
+            for setting in _settings_of(rows, task):
+                row = [task, setting.label]
+                for m in others:
+                    d = diffs[m].get((task, setting.label))
+                    row.append(
+                        f"{d['mean']:+.3f} ± {d['half_width']:.3f} "
+                        f"({d['at_least']}/{d['seeds']:.0f})"
+                        if d
+                        else ""
+                    )
+                lines.append("| " + " | ".join(row) + " |")
     lines += ["", "Reference returns (`experts.json`):", ""]
     lines += ["| task | expert | random |", "|---|---|---|"]
     for task in tasks:
@@ -619,6 +684,8 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     lines += ["", "Produced by:", ""]
     for command in dict.fromkeys(r["command"] for r in rows):
         lines.append(f"    {command}")
+    if pooled_by:
+        lines += ["", "Pooled into this table by:", "", f"    {pooled_by}"]
     lines += ["", "Hardware: " + "; ".join(dict.fromkeys(r["hardware"] for r in rows)) + "."]
     libs = dict.fromkeys(", ".join(f"{k} {v}" for k, v in r["versions"].items()) for r in rows)
     lines += ["", "Versions: " + "; ".join(libs) + ".", ""]
@@ -684,11 +751,31 @@ def rescore(out: Path, experts_dir: Path) -> None:
     say(f"{len(rows)} records rescored with {experts_dir / 'experts.json'}")
 
 
-def report(out: Path) -> None:
-    rows = read_records(out / RECORDS)
+def pooled_records(out: Path, pool: Sequence[Path] = ()) -> list[dict[str, Any]]:
+    """The records of ``out`` and of every ``pool`` folder, in that order. A (task, setting,
+    seed, method) found twice must be the same record; the report of several runs (e.g. seeds
+    0-4 and held-out seeds 5-9) is then one table."""
+    rows: dict[tuple[str, str, int, str], dict[str, Any]] = {}
+    for folder in (out, *pool):
+        path = folder / RECORDS
+        if folder != out and not path.is_file():
+            raise BenchError(f"--pool {folder}: no {RECORDS} there")
+        for r in read_records(path):
+            key = record_key(r)
+            if key in rows and rows[key] != r:
+                raise BenchError(
+                    f"--pool {folder}: {key[0]} N={key[1]} seed={key[2]} {key[3]} is already a "
+                    "different record; pool runs of different seeds or methods"
+                )
+            rows[key] = r
+    return list(rows.values())
+
+
+def report(out: Path, pool: Sequence[Path] = (), command: str | None = None) -> None:
+    rows = pooled_records(out, pool)
     if not rows:
         raise BenchError(f"no records in {out / RECORDS}; run the benchmark first")
-    atomic_write_text(out / TABLE, markdown(rows))
+    atomic_write_text(out / TABLE, markdown(rows, pooled_by=command if pool else None))
     atomic_write_bytes(out / FIGURE, figure(rows))
     say(f"{len(rows)} records -> {out / TABLE}, {out / FIGURE}")
 
@@ -741,6 +828,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--report-only", action="store_true", help="rebuild gym.md and gym.png from the records"
     )
     parser.add_argument(
+        "--pool",
+        nargs="+",
+        type=Path,
+        default=[],
+        metavar="DIR",
+        help="with --report-only: also read the records of these benchmark folders (e.g. other "
+        "seeds) into --out's gym.md and gym.png; --out's own records, if any, are not rewritten",
+    )
+    parser.add_argument(
         "--rescore",
         action="store_true",
         help="recompute the records' normalised scores from --experts-dir's experts.json first",
@@ -758,11 +854,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise BenchError("--eval-episodes and --bc-batch-size must be >= 1")
         if args.bc_batches < 1:
             raise BenchError("--bc-batches must be >= 1")
+        if args.pool and not args.report_only:
+            raise BenchError("--pool reads records into a report: add --report-only")
+        if args.pool and args.rescore:
+            raise BenchError("--pool and --rescore together: rescore each folder on its own first")
         if not args.report_only:
             run_all(args, command)
         if args.rescore:
             rescore(Path(args.out), Path(args.experts_dir))
-        report(Path(args.out))
+        report(Path(args.out), args.pool, command)
     except (BenchError, train.UsageError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

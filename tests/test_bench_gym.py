@@ -159,3 +159,57 @@ def test_selection_is_a_function_of_seed_and_n(experts: Path) -> None:
     assert bench.Setting.parse("1/20").label == "1/20" and bench.Setting.parse("1/20").x == 0.05
     with pytest.raises(bench.BenchError):
         bench.select(data, bench.Setting(4), 0)  # the file has 3 episodes
+
+
+def synthetic(method: str, seed: int, score: float, sha: str = "d", **extra: Any) -> dict[str, Any]:
+    """A record with what the report reads (no learner run)."""
+    return {
+        "task": "CartPole-v1", "setting": "1", "n_episodes": 1, "every": 1, "seed": seed,
+        "method": method, "normalized_score": score, "data_sha256": sha, "train_seconds": 1.0,
+        "n_transitions": 10, "return_mean": 100.0 * score, "command": f"python bench {method}",
+        "hardware": "h", "versions": {"torch": "t"}, "expert_return_mean": 500.0,
+        "random_return_mean": 20.0, "protocol": {"eval_episodes": 2, "bc_batch_size": 32},
+        "bc_batches": 5,
+        "lfd_config": {"activation": "tanh", "normalize_obs": False}, **extra,
+    }  # fmt: skip
+
+
+def test_paired_differences_match_a_hand_computation() -> None:
+    rcal = [0.9, 0.8, 1.0, 0.7, 0.6]
+    bc = [0.8, 0.9, 0.7, 0.7, 0.5]
+    rows = [synthetic("rcal", i, s) for i, s in enumerate(rcal)]
+    rows += [synthetic("bc", i, s) for i, s in enumerate(bc)]
+    rows.append(synthetic("rcal", 9, 1.0))  # no BC record of seed 9: left out of the pairs
+    got = bench.paired(rows, "rcal", "bc")[("CartPole-v1", "1")]
+    # differences 0.1, -0.1, 0.3, 0, 0.1: mean 0.08, sample std sqrt(0.022), t(0.975, 4) = 2.7764
+    assert got["mean"] == pytest.approx(0.08)
+    assert got["half_width"] == pytest.approx(2.776445 * np.sqrt(0.022) / np.sqrt(5), rel=1e-5)
+    assert (got["seeds"], got["at_least"]) == (5, 4)
+
+
+def test_paired_refuses_records_of_different_transitions() -> None:
+    rows = [synthetic("rcal", 0, 0.9, sha="a"), synthetic("bc", 0, 0.8, sha="b")]
+    with pytest.raises(bench.BenchError, match="different transitions"):
+        bench.paired(rows, "rcal", "bc")
+
+
+def test_pool_reports_two_folders_as_one_table(tmp_path: Path) -> None:
+    first, second, out = tmp_path / "seeds0", tmp_path / "seeds1", tmp_path / "pooled"
+    for folder, seed, (r, b) in ((first, 0, (0.875, 0.625)), (second, 1, (0.625, 0.875))):
+        folder.mkdir()
+        bench.write_records(
+            folder / "gym.jsonl.gz", [synthetic("rcal", seed, r), synthetic("bc", seed, b)]
+        )
+    out.mkdir()
+    argv = ["--report-only", "--out", str(out), "--pool", str(first), str(second)]
+    assert bench.main(argv) == 0
+    table = (out / "gym.md").read_text()
+    # differences +0.25, -0.25 (exact in binary): mean 0; sample std 0.25 sqrt(2), so the
+    # half-width is t(0.975, 1) * 0.25 = 12.706 * 0.25 = 3.177
+    assert "| CartPole-v1 | 1 | +0.000 ± 3.177 (1/2) |" in table
+    assert "Pooled into this table by:" in table
+    assert not (out / "gym.jsonl.gz").exists()  # the pooled folders keep the records
+    # the same key twice with different numbers is refused, and so is --pool without --report-only
+    bench.write_records(second / "gym.jsonl.gz", [synthetic("rcal", 0, 0.5)])
+    assert bench.main(argv) == 2
+    assert bench.main(["--out", str(out), "--pool", str(first)]) == 2
