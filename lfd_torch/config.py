@@ -157,6 +157,11 @@ class TrainConfig:
     demo_episodes: int | None = _f(
         None, "keep the first N trajectories of --demos (by trajectory id; default: all)"
     )
+    demo_every: int = _f(
+        1,
+        "keep every M-th transition of each --demos trajectory, from its first (after "
+        "--demo-episodes; IQ-Learn's offline protocol keeps every 20th)",
+    )
     nonexpert_demos: str | None = _f(
         None,
         "non-expert transitions D_NE (.npz or Minari) instead of sampling --nonexpert-trajectories "

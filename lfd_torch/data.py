@@ -140,6 +140,27 @@ class Transitions:
         Rows keep their trajectory ids and steps; not validated (the cheap internal path)."""
         return Transitions(**{name: getattr(self, name)[index] for name in ALL_FIELDS})
 
+    def subsample(self, every: int) -> Transitions:
+        """Every ``every``-th transition of each trajectory, from its first: the rows whose
+        position among their trajectory's rows (in row order) is 0, ``every``, 2 ``every``, ...
+        IQ-Learn's offline protocol keeps every 20th of one episode. A kept row keeps its own
+        successor and flags, so its sampled Bellman quantities are those of the full data."""
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"every={every!r}: must be an integer >= 1 (1 keeps every row)")
+        if every == 1:
+            return self
+        traj = self.trajectory_ids
+        n = traj.shape[0]
+        order = torch.argsort(traj, stable=True)  # rows grouped by trajectory, in row order
+        grouped = traj[order]
+        rows = torch.arange(n, device=traj.device)
+        starts = torch.ones(n, dtype=torch.bool, device=traj.device)
+        starts[1:] = grouped[1:] != grouped[:-1]
+        first = torch.cummax(torch.where(starts, rows, torch.zeros_like(rows)), 0).values
+        position = torch.empty_like(rows)
+        position[order] = rows - first
+        return self.select(position % every == 0)
+
     @property
     def has_terminals(self) -> bool:
         """Whether any transition is terminal (then Bellman quantities mask its successor)."""

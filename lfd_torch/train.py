@@ -274,15 +274,16 @@ def load_demos(
 
 
 def first_episodes(data: Transitions, cfg: TrainConfig) -> Transitions:
-    """The first ``--demo-episodes`` trajectories of ``data`` (by trajectory id), or all."""
-    if cfg.demo_episodes is None:
-        return data
-    ids = torch.unique(data.trajectory_ids)
-    if cfg.demo_episodes > len(ids):
-        raise UsageError(
-            f"--demo-episodes {cfg.demo_episodes}: --demos holds only {len(ids)} trajectories"
-        )
-    return data.select(torch.isin(data.trajectory_ids, ids[: cfg.demo_episodes]))
+    """The first ``--demo-episodes`` trajectories of ``data`` (by trajectory id), or all, with
+    every ``--demo-every``-th transition of each kept (:meth:`Transitions.subsample`)."""
+    if cfg.demo_episodes is not None:
+        ids = torch.unique(data.trajectory_ids)
+        if cfg.demo_episodes > len(ids):
+            raise UsageError(
+                f"--demo-episodes {cfg.demo_episodes}: --demos holds only {len(ids)} trajectories"
+            )
+        data = data.select(torch.isin(data.trajectory_ids, ids[: cfg.demo_episodes]))
+    return data.subsample(cfg.demo_every)
 
 
 def make_env(cfg: TrainConfig) -> Any:
@@ -1122,6 +1123,8 @@ def check_config(cfg: TrainConfig) -> None:
         raise UsageError(f"--transfer-gamma {cfg.transfer_gamma}: must be in [0, 1)")
     if cfg.demo_episodes is not None and cfg.demo_episodes < 1:
         raise UsageError(f"--demo-episodes {cfg.demo_episodes}: must be >= 1")
+    if cfg.demo_every < 1:
+        raise UsageError(f"--demo-every {cfg.demo_every}: must be >= 1 (1 keeps every transition)")
     if cfg.rl_steps is not None and cfg.rl_steps < 1:
         raise UsageError(f"--rl-steps {cfg.rl_steps}: must be >= 1")
     if cfg.reoptimise or (cfg.reoptimise is None and cfg.algo == "csi" and cfg.env != GARNET_ENV):

@@ -148,11 +148,8 @@ def select(data: Transitions, setting: Setting, seed: int) -> Selection:
     if setting.n > len(ids):
         raise BenchError(f"N={setting.label} needs {setting.n} episodes, the file has {len(ids)}")
     chosen = ids[np.random.default_rng([seed, setting.n]).choice(len(ids), setting.n, False)]
-    keep = np.zeros(len(traj), dtype=bool)
-    for episode in chosen:
-        rows = np.flatnonzero(traj == episode)
-        keep[rows[np.arange(len(rows)) % setting.every == 0]] = True
-    picked = data.select(torch.from_numpy(keep))
+    keep = torch.from_numpy(np.isin(traj, chosen))
+    picked = data.select(keep).subsample(setting.every)  # what --demo-every keeps, too
     return Selection(picked, [int(e) for e in chosen], transitions_hash(picked))
 
 

@@ -434,3 +434,45 @@ def test_sample_env_shifts_discrete_spaces_with_a_start_to_zero() -> None:
     assert data.states.tolist() == [0, 1, 1, 2]
     assert data.actions.tolist() == [1, 0, 1, 1]
     assert data.next_states.tolist() == [1, 1, 2, 0]
+
+
+def _rows(traj: list[int]) -> Transitions:
+    """Transitions whose state is their row number, in the trajectories ``traj`` (row order)."""
+    n = len(traj)
+    rows = torch.arange(n)
+    return Transitions(
+        states=rows, actions=torch.zeros(n, dtype=torch.int64), next_states=rows + 1,
+        trajectory_ids=torch.tensor(traj, dtype=torch.int64), steps=rows.clone(),
+        terminated=rows % 3 == 0, truncated=rows % 4 == 0,
+    )  # fmt: skip
+
+
+def test_subsample_keeps_every_mth_row_of_each_trajectory_by_hand() -> None:
+    # trajectory 5 at rows 0, 1, 2, 5, 6; trajectory 2 at rows 3, 4, 7 (interleaved on purpose)
+    data = _rows([5, 5, 5, 2, 2, 5, 5, 2])
+    kept = data.subsample(2)
+    # trajectory 5: its rows 0, 2, 6 (positions 0, 2, 4); trajectory 2: rows 3, 7 (positions 0, 2)
+    assert kept.states.tolist() == [0, 2, 3, 6, 7]
+    assert kept.next_states.tolist() == [1, 3, 4, 7, 8]  # each row keeps its own successor
+    assert kept.terminated.tolist() == [True, False, True, True, False]
+    assert kept.truncated.tolist() == [True, False, False, False, False]
+    assert data.subsample(1) is data
+    assert data.subsample(100).states.tolist() == [0, 3]  # the first row of each trajectory
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="must be an integer >= 1"):
+            data.subsample(bad)  # type: ignore[arg-type]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    traj=st.lists(st.integers(0, 4), min_size=1, max_size=40),
+    every=st.integers(1, 7),
+)
+def test_subsample_is_a_loop_over_each_trajectorys_rows(traj: list[int], every: int) -> None:
+    data = _rows(traj)
+    ids = np.asarray(traj)
+    keep = np.zeros(len(ids), dtype=bool)
+    for t in np.unique(ids):
+        rows = np.flatnonzero(ids == t)
+        keep[rows[::every]] = True
+    assert data.subsample(every).states.tolist() == np.flatnonzero(keep).tolist()

@@ -353,6 +353,19 @@ def test_demo_episodes_keeps_the_first_trajectories(demos: Path, capsys) -> None
     assert rc == 2 and "holds only 2 trajectories" in err
 
 
+def test_demo_every_keeps_every_mth_transition_of_the_kept_episodes(demos: Path, capsys) -> None:
+    given = Transitions.load(demos)
+    flags = ["--demos", str(demos), *FAST, "--demo-episodes", "1", "--demo-every", "20"]
+    expert = train.make_problem(train.parse_config(flags)).expert
+    first = given.select(given.trajectory_ids == 0)
+    rows = torch.arange(0, len(first.states), 20)  # one sampled episode: its rows are in order
+    for name in ALL_FIELDS:
+        assert torch.equal(getattr(expert, name), getattr(first, name)[rows]), name
+    for bad in ("0", "-3"):
+        rc, _, err = _run(["--demos", str(demos), *FAST, "--demo-every", bad], capsys)
+        assert rc == 2 and f"--demo-every {bad}: must be >= 1" in err
+
+
 @pytest.mark.parametrize(
     ("flags", "pattern"),
     [
