@@ -1,0 +1,107 @@
+"""lfd_torch.runs: a run's greedy policy rebuilt from config.json and score.pt acts as the one the
+run scored; checked by replaying the run's own evaluation episodes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gymnasium
+import numpy as np
+import pytest
+
+from lfd_torch import train
+from lfd_torch.data import sample_env
+from lfd_torch.runs import GreedyPolicy, load_config, load_policy, load_score
+
+
+def controller(obs: np.ndarray, rng: np.random.Generator) -> int:
+    return int(3 * obs[2] + obs[3] + 0.1 * obs[0] + 0.3 * obs[1] > 0)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("demos") / "cartpole.npz"
+    sample_env(gymnasium.make("CartPole-v1"), controller, n_trajectories=2, horizon=60, rng=0).save(
+        path
+    )
+    return path
+
+
+FLAGS = ["--env", "CartPole-v1", "--steps", "20", "--eval-episodes", "3", "--no-progress"]
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        ["--algo", "rcal", "--score", "mlp", "--normalize-obs", "--nonexpert-trajectories", "5"],
+        ["--algo", "classif", "--score", "linear"],
+        ["--algo", "tree"],
+    ],
+    ids=["rcal-mlp-standardised", "classif-linear", "tree"],
+)
+def test_a_reloaded_policy_replays_the_runs_evaluation(
+    demos: Path, tmp_path: Path, flags: list[str]
+) -> None:
+    run = tmp_path / "run"
+    assert train.main(["--demos", str(demos), *FLAGS, *flags, "--out", str(run)]) == 0
+    cfg = load_config(run)
+    env = train.make_env(cfg)
+    policy = load_policy(run)
+    replayed = train.rollout_returns(env, policy, cfg.eval_episodes, train.eval_seed(cfg))
+    np.testing.assert_array_equal(replayed, np.load(run / "eval_returns.npy"))
+    # predict: a batch at once gives what one observation at a time does
+    obs = np.stack([env.reset(seed=s)[0] for s in range(8)])
+    batch, state = policy.predict(obs)
+    assert state is None and batch.shape == (8,)
+    assert batch.tolist() == [policy(o) for o in obs]
+    assert policy.predict(obs[0])[0] == policy(obs[0])
+
+
+def test_the_action_space_start_is_added() -> None:
+    import torch
+
+    from lfd_torch.features import ObservationFeatures
+    from lfd_torch.scores import LinearScore
+
+    score = LinearScore(ObservationFeatures(2), 3)
+    with torch.no_grad():
+        score.theta.copy_(torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))  # scores x0, x1, 0
+    policy = GreedyPolicy(score, action_start=-1)
+    assert policy(np.array([2.0, 0.5])) == -1 and policy(np.array([0.1, 0.5])) == 0
+
+
+def test_runs_it_cannot_rebuild_are_refused_with_the_reason(demos: Path, tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="is .* a run directory"):
+        load_policy(tmp_path)
+    garnet = tmp_path / "garnet"
+    assert (
+        train.main(["--algo", "classif", "--steps", "5", "--no-progress", "--out", str(garnet)])
+        == 0
+    )
+    with pytest.raises(ValueError, match="policy.npy"):
+        load_score(garnet)
+    run = tmp_path / "mlp"
+    assert (
+        train.main(
+            [
+                "--demos",
+                str(demos),
+                *FLAGS,
+                "--algo",
+                "classif",
+                "--score",
+                "mlp",
+                "--out",
+                str(run),
+            ]
+        )
+        == 0
+    )
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, "hidden": "7"}))
+    with pytest.raises(ValueError, match="does not fit the network config.json describes"):
+        load_policy(run)
+    (run / "config.json").write_text(json.dumps({**config, "bogus": 1}))
+    with pytest.raises(ValueError, match="unknown fields"):
+        load_policy(run)
