@@ -39,6 +39,6 @@ episode, RCAL-MLP with tanh on standardised observations scored, on seeds 0-4 th
 LunarLander-v3 0.912 and 0.928 (ReLU on raw observations 0.543 and 0.615, behaviour cloning
 0.517 and 0.438); MountainCar-v0 0.769 and 0.825 (ReLU 0.727 and 0.696, behaviour cloning 0.786
 and 0.700). On CartPole-v1, tanh on raw observations scored 0.949 and 1.000 (ReLU 0.939 and
-0.990), and from one episode with every 20th transition kept 0.688 and 0.673 (ReLU 0.522 and
+0.990), and from one episode with every 20th transition kept 0.687 and 0.673 (ReLU 0.522 and
 0.030); standardising its observations lowered both. A task not listed takes ReLU on raw
 observations."""

@@ -210,12 +210,15 @@ def stored_mlp_settings(record: dict[str, Any]) -> tuple[str, bool]:
 def stored_rcal_lr(record: dict[str, Any]) -> float | None:
     """The learning rate of RCAL's own steps in a stored lfd record: its ``lfd_config``'s
     ``rcal_lr``; a record without one (made before the rate had its own default) took its
-    ``lr`` in both phases. None for Classif."""
+    ``lr`` in both phases. None for Classif and for the subgradient (linear scores), which has
+    no rate of its own for them (``train.rcal_lr``)."""
     if record.get("method") != "rcal":
         return None
     from lfd_torch.trainers.base import default_lr
 
     config = record.get("lfd_config", {})
+    if config.get("optimizer") not in (None, "adam"):
+        return None
     rate = config.get("rcal_lr")
     return float(rate if rate is not None else config.get("lr", default_lr("adam")))
 

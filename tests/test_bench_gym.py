@@ -132,6 +132,11 @@ def test_bench_gym_records_report_and_resume(
     legacy = {**rcal, "lfd_config": {**rcal["lfd_config"], "rcal_lr": None}}
     assert bench.stored_rcal_lr(legacy) == rcal["lfd_config"]["lr"] == pytest.approx(1e-2)
     assert bench.stored_rcal_lr(next(r for r in rows if r["method"] == "classif")) is None
+    # a linear score's subgradient takes lr (its step scale) in both phases: no rate of its own,
+    # as train.rcal_lr says for such a run, so its records resume
+    linear = {**rcal, "lfd_config": {**legacy["lfd_config"], "optimizer": "subgradient", "lr": 3.0}}
+    assert bench.stored_rcal_lr(linear) is None
+    assert train.rcal_lr(train.parse_config(["--score", "linear", "--algo", "rcal"])) is None
     bench.write_records(out / "gym.jsonl.gz", [legacy if r is rcal else r for r in rows])
     assert bench.main(argv(experts, out)) == 2
     assert "RCAL's own steps at 0.01; these flags give 0.001" in capsys.readouterr().err
