@@ -664,16 +664,16 @@ def random_returns(env: Any, episodes: int, seed: int) -> np.ndarray:
 
 
 def score_policy(
-    cfg: TrainConfig, problem: Problem, act: Callable[[Any], int]
+    cfg: TrainConfig, env: Any, act: Callable[[Any], int]
 ) -> tuple[dict[str, float], np.ndarray]:
-    """Returns of ``act`` over ``--eval-episodes`` held-out seeds, with the normalised score
-    ``(R - R_random) / (R_expert - R_random)`` when the expert's return is known (SPEC
+    """Returns of ``act`` in ``env`` over ``--eval-episodes`` held-out seeds, with the normalised
+    score ``(R - R_random) / (R_expert - R_random)`` when the expert's return is known (SPEC
     section 10). ``(metrics, per-episode returns)``."""
     from lfd_torch.envs.reference import expert_return
 
     seed = eval_seed(cfg)
-    returns = rollout_returns(problem.env, act, cfg.eval_episodes, seed)
-    rand = random_returns(problem.env, cfg.eval_episodes, seed)
+    returns = rollout_returns(env, act, cfg.eval_episodes, seed)
+    rand = random_returns(env, cfg.eval_episodes, seed)
     metrics = {
         "return_mean": float(returns.mean()),
         "return_std": float(returns.std()),
@@ -802,7 +802,7 @@ def _scored(
             with torch.no_grad():
                 return int(score(x).argmax(-1)) + action_start
 
-        scored, returns = score_policy(cfg, problem, act)
+        scored, returns = score_policy(cfg, problem.env, act)
         metrics.update(scored, eval_returns=returns.tolist())
         if problem.transfer_env is not None:  # the policy as it is, on the changed dynamics
             moved = rollout_returns(problem.transfer_env, act, cfg.eval_episodes, eval_seed(cfg))

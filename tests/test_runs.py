@@ -105,3 +105,34 @@ def test_runs_it_cannot_rebuild_are_refused_with_the_reason(demos: Path, tmp_pat
     (run / "config.json").write_text(json.dumps({**config, "bogus": 1}))
     with pytest.raises(ValueError, match="unknown fields"):
         load_policy(run)
+
+
+def test_evaluate_reproduces_the_runs_metrics_and_scores_more_episodes(
+    demos: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from lfd_torch import evaluate
+
+    run = tmp_path / "run"
+    flags = [*FLAGS, "--algo", "rcal", "--score", "mlp", "--nonexpert-trajectories", "5"]
+    assert train.main(["--demos", str(demos), *flags, "--out", str(run)]) == 0
+    metrics = json.loads((run / "metrics.json").read_text())
+    metrics["eval_returns"] = np.load(run / "eval_returns.npy").tolist()
+    out = tmp_path / "scored.json"
+    assert evaluate.main([str(run), "--json", str(out)]) == 0
+    again = json.loads(out.read_text())
+    for key in ("return_mean", "return_std", "random_return_mean", "eval_returns"):
+        assert again[key] == metrics[key], key
+    assert "return=" in capsys.readouterr().out
+    # more episodes from the same first seed: the run's 3 episodes come first
+    more = evaluate.evaluate(str(run), episodes=5)
+    assert more["eval_returns"][:3] == metrics["eval_returns"] and len(more["eval_returns"]) == 5
+    assert more["eval_seed"] == again["eval_seed"] == train.eval_seed(load_config(run))
+    for argv, message in (
+        ([str(tmp_path / "nowhere")], "a run directory of lfd_torch.train"),
+        ([str(run), "--episodes", "0"], "--episodes 0: must be >= 1"),
+        ([str(run), "--env-kwargs", "[1]"], "--env-kwargs"),
+        ([str(run), "--json", str(tmp_path)], "--json"),  # a directory: nothing replaces it
+    ):
+        assert evaluate.main(argv) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1, err
