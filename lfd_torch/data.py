@@ -22,6 +22,7 @@ are read with ``allow_pickle=False``: a data file can never run code, and one th
 from __future__ import annotations
 
 import dataclasses
+import operator
 import os
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -141,17 +142,25 @@ class Transitions:
         return Transitions(**{name: getattr(self, name)[index] for name in ALL_FIELDS})
 
     def subsample(self, every: int) -> Transitions:
-        """Every ``every``-th transition of each trajectory, from its first: the rows whose
-        position among their trajectory's rows (in row order) is 0, ``every``, 2 ``every``, ...
-        IQ-Learn's offline protocol keeps every 20th of one episode. A kept row keeps its own
-        successor and flags, so its sampled Bellman quantities are those of the full data."""
-        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-            raise ValueError(f"every={every!r}: must be an integer >= 1 (1 keeps every row)")
-        if every == 1:
+        """Every ``every``-th step of each trajectory, from its first: ordered by ``steps``
+        within a trajectory (row order among equal steps), the rows at positions 0, ``every``,
+        2 ``every``, ... IQ-Learn's offline protocol keeps every 20th of one episode. Rows keep
+        their order in the data, and each keeps its own successor and flags, so its sampled
+        Bellman quantities are those of the full data."""
+        given = every
+        try:
+            every = -1 if isinstance(given, bool) else operator.index(given)
+        except TypeError:
+            every = -1
+        if every < 1:
+            raise ValueError(f"every={given!r}: must be an integer >= 1 (1 keeps every row)")
+        n = self.trajectory_ids.shape[0]
+        if every == 1 or n == 0:
             return self
-        traj = self.trajectory_ids
-        n = traj.shape[0]
-        order = torch.argsort(traj, stable=True)  # rows grouped by trajectory, in row order
+        traj, steps = self.trajectory_ids, self.steps
+        # rows by (trajectory, step); steps are >= 0 (validate), so the key orders both
+        key = (traj - traj.min()) * (int(steps.max()) + 1) + steps
+        order = torch.argsort(key, stable=True)
         grouped = traj[order]
         rows = torch.arange(n, device=traj.device)
         starts = torch.ones(n, dtype=torch.bool, device=traj.device)

@@ -33,20 +33,35 @@ from lfd_torch.scores import ScoreFunction
 __all__ = ["GreedyPolicy", "load_config", "load_policy", "load_score"]
 
 
+RENAMED: dict[str, tuple[str, dict[str, str]]] = {"mu": ("expert_mu", {"mc": "monte-carlo"})}
+"""Fields of older ``config.json`` files: old name -> (new name, old value -> new value)."""
+
+
 def load_config(run: str | os.PathLike[str]) -> TrainConfig:
-    """The :class:`~lfd_torch.config.TrainConfig` a run wrote to ``config.json``."""
+    """The :class:`~lfd_torch.config.TrainConfig` a run wrote to ``config.json`` (an older file's
+    renamed fields, :data:`RENAMED`, under their new names)."""
     path = Path(run) / "config.json"
     if not path.is_file():
         raise FileNotFoundError(
             f"{path}: no such file; is {run} a run directory of lfd_torch.train?"
         )
-    raw = json.loads(path.read_text())
+    try:
+        raw = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not the JSON lfd_torch.train writes ({err})") from err
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: expected a JSON object of the run's flags")
+    for old, (new, values) in RENAMED.items():
+        if old in raw and new not in raw:
+            value = raw.pop(old)
+            raw[new] = values.get(value, value) if isinstance(value, str) else value
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(raw) - fields)
     if unknown:
-        raise ValueError(f"{path}: unknown fields {unknown}; written by another lfd_torch version?")
+        raise ValueError(
+            f"{path}: unknown fields {unknown}, from another lfd_torch version; delete them if "
+            "this version has no such flags"
+        )
     # list-valued flags are tuples in the config (argparse gives lists; both iterate the same)
     return TrainConfig(**raw)
 
@@ -77,6 +92,20 @@ def load_score(run: str | os.PathLike[str], env: Any = None) -> ScoreFunction:
             f"{env.observation_space}); its greedy policy is policy.npy"
         )
     obs_dim, n_actions = int(shape[0]), int(env.action_space.n)
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:  # a truncated or foreign file: torch raises several types
+        raise ValueError(f"{path}: not a state dict torch.load can read ({err})") from err
+    shift = state.get("features.shift") if isinstance(state, dict) else None
+    if isinstance(shift, torch.Tensor) and shift.numel() != obs_dim:
+        raise ValueError(
+            f"{run}: this env observes {obs_dim} values, the run's observed {shift.numel()}; "
+            f"score it on {cfg.env} with the run's --env-kwargs"
+        )
+    if cfg.score == "mlp" and cfg.activation is None:
+        # a config.json older than --activation: its network is ReLU, not the task's default of
+        # today (a tanh network would load the same weights and act otherwise)
+        cfg = dataclasses.replace(cfg, activation="relu")
     features = ObservationFeatures(obs_dim)  # shift and scale come back with the state dict
     score: ScoreFunction
     if cfg.algo == "tree":
@@ -87,24 +116,39 @@ def load_score(run: str | os.PathLike[str], env: Any = None) -> ScoreFunction:
         score = train.make_score(cfg, features, n_actions)
     else:
         raise ValueError(f"{run}: --algo {cfg.algo} --score {cfg.score} has no greedy score here")
-    state = torch.load(path, weights_only=True, map_location="cpu")
     try:
         score.load_state_dict(state)
-    except RuntimeError as err:
-        raise ValueError(f"{path} does not fit the network config.json describes: {err}") from err
+    except (RuntimeError, TypeError, KeyError, AttributeError) as err:
+        raise ValueError(
+            f"{path} does not fit the network of config.json on an env of {obs_dim} "
+            f"observations and {n_actions} actions: {err}"
+        ) from err
     return score.eval()
+
+
+def _as_array(obs: Any) -> np.ndarray:
+    """float64 observations from arrays, lists or tensors (on any device, with grad or not)."""
+    if isinstance(obs, torch.Tensor):
+        obs = obs.detach().cpu().numpy()
+    return np.asarray(obs, dtype=np.float64)
 
 
 class GreedyPolicy:
     """``argmax_a Q(obs, a)`` of a score function, in the env's action space (its ``start``
     added). ``policy(obs)`` takes one observation; :meth:`predict` a batch, as
-    stable-baselines3's ``predict`` does."""
+    stable-baselines3's ``predict`` does. It is what ``python -m lfd_torch.train`` scores."""
 
     def __init__(self, score: ScoreFunction, action_start: int = 0) -> None:
         self.score, self.action_start = score, int(action_start)
 
     def __call__(self, obs: Any) -> int:
-        return int(self.predict(np.asarray(obs)[None])[0][0])
+        x = _as_array(obs)
+        if x.ndim != 1:
+            raise ValueError(
+                f"policy(obs) takes one observation, got shape {x.shape}; policy.predict takes "
+                "a batch"
+            )
+        return int(self.predict(x)[0])
 
     def predict(
         self,
@@ -116,7 +160,7 @@ class GreedyPolicy:
         """Greedy actions ``[N]`` for observations ``[N, obs_dim]`` (or one observation:
         then one action); ``state`` and ``episode_start`` are accepted and ignored (no memory),
         and the policy is greedy whatever ``deterministic`` says."""
-        x = torch.as_tensor(np.asarray(observation, dtype=np.float64))
+        x = torch.as_tensor(_as_array(observation))
         single = x.ndim == 1
         with torch.no_grad():
             actions = self.score(x.reshape(1, -1) if single else x).argmax(-1).numpy()

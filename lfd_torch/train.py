@@ -58,6 +58,7 @@ from lfd_torch.features import (
 )
 from lfd_torch.logging import RunLogger
 from lfd_torch.mdp import EvalMethod, TabularMDP, fast_method
+from lfd_torch.runs import GreedyPolicy
 from lfd_torch.scores import LinearScore, MLPScore, ScoreFunction
 
 CONSTRAINT_WEIGHTS = {"l1": 0.1, "state-only": 10.0, "state-only-pairs": 10.0, "l2": 1.0}
@@ -796,11 +797,15 @@ def _scored(
         action_start = int(problem.env.action_space.start)
         obs_start = int(problem.env.observation_space.start) if problem.n_states is not None else 0
 
-        def act(obs: Any) -> int:
-            x = torch.as_tensor(np.asarray(obs)).reshape(1, -1)
-            x = x.reshape(1) - obs_start if problem.n_states is not None else x.double()
+        def act_on_index(obs: Any) -> int:
+            x = torch.as_tensor(np.asarray(obs)).reshape(1) - obs_start
             with torch.no_grad():
                 return int(score(x).argmax(-1)) + action_start
+
+        # on vector observations the policy lfd_torch.runs.load_policy rebuilds from the run
+        act: Callable[[Any], int] = (
+            act_on_index if problem.n_states is not None else GreedyPolicy(score, action_start)
+        )
 
         scored, returns = score_policy(cfg, problem.env, act)
         metrics.update(scored, eval_returns=returns.tolist())
@@ -1125,6 +1130,11 @@ def check_config(cfg: TrainConfig) -> None:
         raise UsageError(f"--demo-episodes {cfg.demo_episodes}: must be >= 1")
     if cfg.demo_every < 1:
         raise UsageError(f"--demo-every {cfg.demo_every}: must be >= 1 (1 keeps every transition)")
+    if cfg.demos is None and (cfg.demo_episodes is not None or cfg.demo_every != 1):
+        raise UsageError(
+            "--demo-episodes and --demo-every select from --demos FILE; without it the expert "
+            "data are sampled (--expert-trajectories, --expert-horizon)"
+        )
     if cfg.rl_steps is not None and cfg.rl_steps < 1:
         raise UsageError(f"--rl-steps {cfg.rl_steps}: must be >= 1")
     if cfg.reoptimise or (cfg.reoptimise is None and cfg.algo == "csi" and cfg.env != GARNET_ENV):

@@ -79,6 +79,7 @@ LFD_METHODS = ("classif", "rcal")
 RECORDS = "gym.jsonl.gz"
 TABLE = "gym.md"
 FIGURE = "gym.png"
+DEFAULT_OUT = "docs/benchmarks"
 BC_BATCH_SIZE = 32  # imitation's default
 BC_BATCHES = 3000  # 10 x the lfd runs' 300 Adam steps: BC's lr is 1e-3, theirs 1e-2
 EVAL_SEED_BASE = 1_000_000  # lfd_torch.train.eval_seed: 1,000,000 + seed
@@ -190,6 +191,13 @@ def lfd_config(task: str, demos: str, method: str, seed: int, args: argparse.Nam
         *shlex.split(args.lfd_flags),
     ]  # fmt: skip
     cfg = train.parse_config(argv)
+    chosen = (cfg.env, cfg.demos, cfg.algo, cfg.seed, cfg.demo_episodes, cfg.demo_every)
+    if chosen != (task, demos, method, seed, None, 1):
+        raise BenchError(
+            f"--lfd-flags {args.lfd_flags!r}: the benchmark sets the task, the transitions "
+            "(--n-episodes N or N/M), the method and the seed itself; leave --env, --demos, "
+            "--demo-episodes, --demo-every, --algo and --seed out of --lfd-flags"
+        )
     train.check_config(cfg)
     return cfg
 
@@ -562,7 +570,17 @@ def paired(
     where ``method`` scored at least ``baseline``."""
     from scipy import stats as scipy_stats  # type: ignore[import-untyped]
 
-    by_key = {record_key(r): r for r in rows}
+    by_key: dict[tuple[str, str, int, str], dict[str, Any]] = {}
+    for r in rows:
+        key = record_key(r)
+        if key in by_key:
+            raise BenchError(f"{key[0]} N={key[1]} seed={key[2]} {key[3]}: two records")
+        if not np.isfinite(float(r["normalized_score"])):
+            raise BenchError(
+                f"{key[0]} N={key[1]} seed={key[2]} {key[3]}: normalised score "
+                f"{r['normalized_score']}; rescore it (--rescore) or rerun it"
+            )
+        by_key[key] = r
     diffs: dict[tuple[str, str], list[float]] = {}
     for (task, setting, seed, m), r in by_key.items():
         other = by_key.get((task, setting, seed, baseline))
@@ -577,7 +595,7 @@ def paired(
             float(r["normalized_score"]) - float(other["normalized_score"])
         )
     out = {}
-    for key, d in diffs.items():
+    for cell, d in diffs.items():
         x = np.asarray(d, dtype=np.float64)
         n = len(x)
         half = (
@@ -585,7 +603,7 @@ def paired(
             if n > 1
             else float("nan")
         )
-        out[key] = {
+        out[cell] = {
             "mean": float(x.mean()),
             "half_width": half,
             "seeds": n,
@@ -756,6 +774,7 @@ def pooled_records(out: Path, pool: Sequence[Path] = ()) -> list[dict[str, Any]]
     seed, method) found twice must be the same record; the report of several runs (e.g. seeds
     0-4 and held-out seeds 5-9) is then one table."""
     rows: dict[tuple[str, str, int, str], dict[str, Any]] = {}
+    settings: dict[tuple[str, str], tuple[str, Path]] = {}  # (task, method) -> what it ran under
     for folder in (out, *pool):
         path = folder / RECORDS
         if folder != out and not path.is_file():
@@ -768,6 +787,21 @@ def pooled_records(out: Path, pool: Sequence[Path] = ()) -> list[dict[str, Any]]
                     "different record; pool runs of different seeds or methods"
                 )
             rows[key] = r
+            ran_under = json.dumps(
+                {
+                    "protocol": {k: v for k, v in r["protocol"].items() if k != "eval_seed"},
+                    "expert_return_mean": r["expert_return_mean"],
+                    "random_return_mean": r["random_return_mean"],
+                },
+                sort_keys=True,
+            )
+            first = settings.setdefault((r["task"], r["method"]), (ran_under, folder))
+            if first[0] != ran_under:
+                raise BenchError(
+                    f"--pool {folder}: its {r['task']} {r['method']} records ran under other "
+                    f"settings or reference returns than those of {first[1]} ({ran_under} "
+                    f"against {first[0]}); pool runs of one protocol"
+                )
     return list(rows.values())
 
 
@@ -803,7 +837,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     parser.add_argument("--experts-dir", default="docs/experts", help="{task}.npz, experts.json")
-    parser.add_argument("--out", default="docs/benchmarks", help="directory of gym.jsonl.gz etc.")
+    parser.add_argument(
+        "--out", help="directory of gym.jsonl.gz, gym.md and gym.png (default: docs/benchmarks)"
+    )
     parser.add_argument(
         "--lfd-flags",
         default="",
@@ -856,6 +892,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise BenchError("--bc-batches must be >= 1")
         if args.pool and not args.report_only:
             raise BenchError("--pool reads records into a report: add --report-only")
+        if args.pool and args.out is None:
+            raise BenchError(
+                "--pool writes its table to --out: name the folder (the default, "
+                "docs/benchmarks, holds the benchmark's own table)"
+            )
+        args.out = args.out or DEFAULT_OUT
         if args.pool and args.rescore:
             raise BenchError("--pool and --rescore together: rescore each folder on its own first")
         if not args.report_only:

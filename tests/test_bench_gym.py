@@ -198,7 +198,17 @@ def test_paired_refuses_records_of_different_transitions() -> None:
         bench.paired(rows, "rcal", "bc")
 
 
-def test_pool_reports_two_folders_as_one_table(tmp_path: Path) -> None:
+def test_paired_refuses_two_records_of_one_key_and_a_nan_score() -> None:
+    twice = [synthetic("rcal", 0, 0.9), synthetic("rcal", 0, 0.8), synthetic("bc", 0, 0.8)]
+    with pytest.raises(bench.BenchError, match="two records"):
+        bench.paired(twice, "rcal", "bc")
+    with pytest.raises(bench.BenchError, match="normalised score nan"):
+        bench.paired([synthetic("rcal", 0, float("nan")), synthetic("bc", 0, 0.8)], "rcal", "bc")
+
+
+def test_pool_reports_two_folders_as_one_table(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     first, second, out = tmp_path / "seeds0", tmp_path / "seeds1", tmp_path / "pooled"
     for folder, seed, (r, b) in ((first, 0, (0.875, 0.625)), (second, 1, (0.625, 0.875))):
         folder.mkdir()
@@ -214,7 +224,44 @@ def test_pool_reports_two_folders_as_one_table(tmp_path: Path) -> None:
     assert "| CartPole-v1 | 1 | +0.000 ± 3.177 (1/2) |" in table
     assert "Pooled into this table by:" in table
     assert not (out / "gym.jsonl.gz").exists()  # the pooled folders keep the records
-    # the same key twice with different numbers is refused, and so is --pool without --report-only
+    # a folder pooled twice: the same records, read once
+    assert bench.main([*argv, str(first)]) == 0
+    assert "| CartPole-v1 | 1 | +0.000 ± 3.177 (1/2) |" in (out / "gym.md").read_text()
+    capsys.readouterr()
+
+    def refused(args: list[str], message: str) -> None:
+        assert bench.main(args) == 2
+        assert message in capsys.readouterr().err
+
+    # another protocol, or other reference returns, in one pool
+    other = tmp_path / "other"
+    other.mkdir()
+    wider = synthetic("rcal", 2, 0.5, protocol={"eval_episodes": 50, "bc_batch_size": 32})
+    bench.write_records(other / "gym.jsonl.gz", [wider])
+    refused([*argv, str(other)], "CartPole-v1 rcal records ran under other settings")
+    bench.write_records(other / "gym.jsonl.gz", [synthetic("rcal", 2, 0.5, expert_return_mean=9.0)])
+    refused([*argv, str(other)], "CartPole-v1 rcal records ran under other settings")
+    # --pool needs --report-only and a named --out (the default holds the benchmark's table)
+    refused(["--out", str(out), "--pool", str(first)], "add --report-only")
+    refused(["--report-only", "--pool", str(first)], "name the folder")
+    # the same key twice with different numbers
     bench.write_records(second / "gym.jsonl.gz", [synthetic("rcal", 0, 0.5)])
-    assert bench.main(argv) == 2
-    assert bench.main(["--out", str(out), "--pool", str(first)]) == 2
+    refused(argv, "CartPole-v1 N=1 seed=0 rcal is already a different record")
+
+
+@pytest.mark.parametrize(
+    "flags", ["--demo-every 20", "--demo-episodes 2", "--seed 3", "--algo tree"]
+)
+def test_lfd_flags_cannot_change_what_the_benchmark_fixes(flags: str) -> None:
+    import argparse
+
+    args = argparse.Namespace(lfd_flags=flags, eval_episodes=2)
+    with pytest.raises(bench.BenchError, match="leave --env, --demos"):
+        bench.lfd_config("CartPole-v1", "demos.npz", "rcal", 0, args)
+    bench.lfd_config(
+        "CartPole-v1",
+        "demos.npz",
+        "rcal",
+        0,
+        argparse.Namespace(lfd_flags="--lam 0.1", eval_episodes=2),
+    )

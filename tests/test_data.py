@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Any
@@ -458,21 +459,37 @@ def test_subsample_keeps_every_mth_row_of_each_trajectory_by_hand() -> None:
     assert kept.truncated.tolist() == [True, False, False, False, False]
     assert data.subsample(1) is data
     assert data.subsample(100).states.tolist() == [0, 3]  # the first row of each trajectory
+    assert data.subsample(np.int64(2)).states.tolist() == [0, 2, 3, 6, 7]
     for bad in (0, -1, 1.5, True):
         with pytest.raises(ValueError, match="must be an integer >= 1"):
             data.subsample(bad)  # type: ignore[arg-type]
+
+
+def test_subsample_counts_steps_not_rows() -> None:
+    # one trajectory stored last step first: every 2nd step from the first is steps 0, 2, 4
+    data = _rows([0] * 6)
+    data = dataclasses.replace(data, steps=torch.tensor([5, 4, 3, 2, 1, 0]))
+    kept = data.subsample(2)
+    assert kept.steps.tolist() == [4, 2, 0]  # in the data's row order
+    assert kept.states.tolist() == [1, 3, 5]
+    empty = data.select(torch.zeros(6, dtype=torch.bool))
+    assert len(empty.subsample(3).states) == 0
 
 
 @settings(max_examples=60, deadline=None)
 @given(
     traj=st.lists(st.integers(0, 4), min_size=1, max_size=40),
     every=st.integers(1, 7),
+    seed=st.integers(0, 2**32 - 1),
 )
-def test_subsample_is_a_loop_over_each_trajectorys_rows(traj: list[int], every: int) -> None:
-    data = _rows(traj)
+def test_subsample_is_a_loop_over_each_trajectorys_steps(
+    traj: list[int], every: int, seed: int
+) -> None:
     ids = np.asarray(traj)
+    steps = np.random.default_rng(seed).permutation(len(ids))  # any order of the steps
+    data = dataclasses.replace(_rows(traj), steps=torch.from_numpy(steps))
     keep = np.zeros(len(ids), dtype=bool)
     for t in np.unique(ids):
         rows = np.flatnonzero(ids == t)
-        keep[rows[::every]] = True
+        keep[rows[np.argsort(steps[rows], kind="stable")][::every]] = True
     assert data.subsample(every).states.tolist() == np.flatnonzero(keep).tolist()

@@ -364,6 +364,9 @@ def test_demo_every_keeps_every_mth_transition_of_the_kept_episodes(demos: Path,
     for bad in ("0", "-3"):
         rc, _, err = _run(["--demos", str(demos), *FAST, "--demo-every", bad], capsys)
         assert rc == 2 and f"--demo-every {bad}: must be >= 1" in err
+    for flag in (["--demo-every", "20"], ["--demo-episodes", "1"]):  # nothing to select from
+        rc, _, err = _run(["--algo", "classif", "--steps", "5", *flag], capsys)
+        assert rc == 2 and "select from --demos FILE" in err
 
 
 @pytest.mark.parametrize(
