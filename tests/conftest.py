@@ -50,3 +50,22 @@ def rng() -> np.random.Generator:
 @pytest.fixture(autouse=True)
 def _deterministic_torch() -> None:
     torch.manual_seed(0)
+
+
+def cartpole_controller(obs: np.ndarray, rng: np.random.Generator | None = None) -> int:
+    """A linear CartPole controller that balances for 500 steps (a stand-in expert)."""
+    return int(3 * obs[2] + obs[3] + 0.1 * obs[0] + 0.3 * obs[1] > 0)
+
+
+def cartpole_demos(path: Any, n_trajectories: int = 2, horizon: int = 60) -> Any:
+    """``cartpole_controller``'s episodes (reset seeds from ``rng=0``) saved at ``path``."""
+    import gymnasium
+
+    from lfd_torch.data import sample_env
+
+    env = gymnasium.make("CartPole-v1")
+    data = sample_env(
+        env, cartpole_controller, n_trajectories=n_trajectories, horizon=horizon, rng=0
+    )
+    data.save(path)
+    return path

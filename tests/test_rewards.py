@@ -17,23 +17,16 @@ import torch
 from torch import nn
 
 from lfd_torch import train
-from lfd_torch.data import Transitions, sample_env
+from lfd_torch.data import Transitions
 from lfd_torch.rewards import LearnedReward, RewardNetwork
 from lfd_torch.trainers import Batch
 from lfd_torch.trainers.csi import csi_targets
-
-
-def controller(obs: np.ndarray, rng: np.random.Generator | None = None) -> int:
-    return int(3 * obs[2] + obs[3] + 0.1 * obs[0] + 0.3 * obs[1] > 0)
+from tests.conftest import cartpole_demos
 
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("demos") / "cartpole.npz"
-    sample_env(gymnasium.make("CartPole-v1"), controller, n_trajectories=2, horizon=40, rng=0).save(
-        path
-    )
-    return path
+    return cartpole_demos(tmp_path_factory.mktemp("demos") / "cartpole.npz", horizon=40)
 
 
 FAST = ["--env", "CartPole-v1", "--score", "mlp", "--steps", "20", "--no-progress"]

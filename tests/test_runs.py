@@ -12,21 +12,13 @@ import pytest
 import torch
 
 from lfd_torch import train
-from lfd_torch.data import sample_env
 from lfd_torch.runs import GreedyPolicy, load_config, load_policy, load_score
-
-
-def controller(obs: np.ndarray, rng: np.random.Generator) -> int:
-    return int(3 * obs[2] + obs[3] + 0.1 * obs[0] + 0.3 * obs[1] > 0)
+from tests.conftest import cartpole_demos
 
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("demos") / "cartpole.npz"
-    sample_env(gymnasium.make("CartPole-v1"), controller, n_trajectories=2, horizon=60, rng=0).save(
-        path
-    )
-    return path
+    return cartpole_demos(tmp_path_factory.mktemp("demos") / "cartpole.npz", horizon=60)
 
 
 FLAGS = ["--env", "CartPole-v1", "--steps", "20", "--eval-episodes", "3", "--no-progress"]

@@ -21,19 +21,12 @@ from lfd_torch import train
 from lfd_torch.data import ALL_FIELDS, Transitions, sample_env
 from lfd_torch.features import ObservationFeatures
 from lfd_torch.scores import MLPScore
-
-
-def controller(obs: np.ndarray, rng: np.random.Generator | None = None) -> int:
-    """A linear CartPole controller that balances for 500 steps (a stand-in expert)."""
-    return int(3 * obs[2] + obs[3] + 0.1 * obs[0] + 0.3 * obs[1] > 0)
+from tests.conftest import cartpole_demos
 
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    path = tmp_path_factory.mktemp("demos") / "cartpole.npz"
-    env = gymnasium.make("CartPole-v1")
-    sample_env(env, controller, n_trajectories=2, horizon=60, rng=0).save(path)
-    return path
+    return cartpole_demos(tmp_path_factory.mktemp("demos") / "cartpole.npz", horizon=60)
 
 
 FAST = ["--env", "CartPole-v1", "--score", "mlp", "--steps", "30", "--no-progress"]
