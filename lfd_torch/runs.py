@@ -113,7 +113,12 @@ def load_score(run: str | os.PathLike[str], env: Any = None) -> ScoreFunction:
 
         score = TreeScore(None, features, n_actions)
     elif cfg.algo in ("classif", "rcal", "csi") and cfg.score in ("mlp", "linear"):
-        score = train.make_score(cfg, features, n_actions)
+        try:
+            score = train.make_score(cfg, features, n_actions)
+        except (AttributeError, TypeError, ValueError, train.UsageError) as err:
+            raise ValueError(
+                f"{Path(run) / 'config.json'}: its network fields do not build one ({err})"
+            ) from err
     else:
         raise ValueError(f"{run}: --algo {cfg.algo} --score {cfg.score} has no greedy score here")
     try:

@@ -101,6 +101,9 @@ def test_runs_it_cannot_rebuild_are_refused_with_the_reason(demos: Path, tmp_pat
         match="does not fit the network of config.json on an env of 4 observations and 2 actions",
     ):
         load_policy(run)
+    (run / "config.json").write_text(json.dumps({**config, "hidden": 64}))
+    with pytest.raises(ValueError, match="its network fields do not build one"):
+        load_policy(run)
     (run / "config.json").write_text(json.dumps({**config, "bogus": 1}))
     with pytest.raises(ValueError, match="unknown fields"):
         load_policy(run)
