@@ -20,7 +20,7 @@ from functools import cached_property
 import torch
 from torch import Tensor
 
-from lfd_torch.data import Transitions
+from lfd_torch.data import Transitions, positions_in_runs
 from lfd_torch.features import StateActionFeatures, TabularFeatures, state_index
 
 # the model-based feature expectations live in lfd_torch.occupancy; re-exported here
@@ -386,8 +386,7 @@ def monte_carlo_mu(data: Transitions, xi: RewardFeatures, gamma: float) -> Tenso
     # runs of consecutive steps of one trajectory; a gap in the steps starts a new run
     start = torch.ones(n, dtype=torch.bool, device=f.device)
     start[1:] = (tid[1:] != tid[:-1]) | (step[1:] != step[:-1] + 1)
-    run_first = torch.cummax(torch.where(start, torch.arange(n, device=f.device), 0), 0).values
-    rank = torch.arange(n, device=f.device) - run_first
+    rank = positions_in_runs(start)
     has_next = torch.zeros(n, dtype=torch.bool, device=f.device)
     has_next[:-1] = ~start[1:]
     out = f.clone()

@@ -159,7 +159,7 @@ class TrainConfig:
     )
     demo_every: int = _f(
         1,
-        "keep every M-th transition of each --demos trajectory, from its first (after "
+        "keep every M-th step of each --demos trajectory, from its first (in step order, after "
         "--demo-episodes; IQ-Learn's offline protocol keeps every 20th)",
     )
     nonexpert_demos: str | None = _f(

@@ -75,6 +75,17 @@ class NextActions(NamedTuple):
 
 
 # --------------------------------------------------------------------------- Transitions
+
+
+def positions_in_runs(starts: Tensor) -> Tensor:
+    """The position of each element inside its run, int64 ``[N]``, for a bool mask ``starts``
+    ``[N]`` that is True where a run begins (``starts[0]`` must be True): 0 at a start, then 1,
+    2, ... up to the next start."""
+    rows = torch.arange(starts.shape[0], device=starts.device)
+    first = torch.cummax(torch.where(starts, rows, torch.zeros_like(rows)), 0).values
+    return rows - first
+
+
 @dataclass(frozen=True, eq=False)  # eq=False: dataclass == on tensors would raise, not compare
 class Transitions:
     """A set of transitions, one row per transition, stored as torch tensors.
@@ -162,12 +173,10 @@ class Transitions:
         key = (traj - traj.min()) * (int(steps.max()) + 1) + steps
         order = torch.argsort(key, stable=True)
         grouped = traj[order]
-        rows = torch.arange(n, device=traj.device)
         starts = torch.ones(n, dtype=torch.bool, device=traj.device)
         starts[1:] = grouped[1:] != grouped[:-1]
-        first = torch.cummax(torch.where(starts, rows, torch.zeros_like(rows)), 0).values
-        position = torch.empty_like(rows)
-        position[order] = rows - first
+        position = torch.empty_like(traj)
+        position[order] = positions_in_runs(starts)
         return self.select(position % every == 0)
 
     @property

@@ -276,7 +276,7 @@ def load_demos(
 
 def first_episodes(data: Transitions, cfg: TrainConfig) -> Transitions:
     """The first ``--demo-episodes`` trajectories of ``data`` (by trajectory id), or all, with
-    every ``--demo-every``-th transition of each kept (:meth:`Transitions.subsample`)."""
+    every ``--demo-every``-th step of each kept (:meth:`Transitions.subsample`)."""
     if cfg.demo_episodes is not None:
         ids = torch.unique(data.trajectory_ids)
         if cfg.demo_episodes > len(ids):
@@ -508,9 +508,7 @@ def make_trainer(
         "batch_size": cfg.batch_size,
         "patience": cfg.patience,
     }
-    if cfg.constraint and not (
-        cfg.algo == "rcal" or (cfg.algo == "csi" and cfg.csi_score == "rcal")
-    ):
+    if cfg.constraint and not trains_rcal(cfg):
         raise UsageError(
             f"--constraint applies to RCAL (--algo rcal, or csi with --csi-score rcal), not to "
             f"--algo {cfg.algo}"
@@ -890,10 +888,14 @@ def resolved_optim(cfg: TrainConfig) -> dict[str, Any]:
     }
 
 
+def trains_rcal(cfg: TrainConfig) -> bool:
+    """Whether the run fits RCAL: ``--algo rcal``, or CSI with RCAL as its step 1."""
+    return cfg.algo == "rcal" or (cfg.algo == "csi" and cfg.csi_score == "rcal")
+
+
 def runs_rcal_loop(cfg: TrainConfig) -> bool:
     """Whether the run trains RCAL's torch loop (RCAL, or CSI's RCAL step; not boosted)."""
-    rcal = cfg.algo == "rcal" or (cfg.algo == "csi" and cfg.csi_score == "rcal")
-    return rcal and cfg.score != "boosted"
+    return trains_rcal(cfg) and cfg.score != "boosted"
 
 
 def rcal_lr(cfg: TrainConfig) -> float | None:

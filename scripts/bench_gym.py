@@ -462,7 +462,7 @@ def run_all(args: argparse.Namespace, command: str) -> list[dict[str, Any]]:
                 continue
             for seed in args.seeds:
                 sel = select(data, setting, seed)
-                first_eval = train.eval_seed(lfd_config(task, "demos.npz", "rcal", seed, args))
+                first_eval = eval_settings(task, "demos.npz", seed, args)["eval_seed"]
                 todo = []
                 for method in methods:
                     key = (task, setting.label, seed, method)
