@@ -33,6 +33,11 @@ merges them into an existing ``experts.json``. The SB3 model files go to ``--mod
 
     python scripts/train_experts.py
     python scripts/train_experts.py --tasks LunarLander-v3 --seed 0 --episodes 50 --out docs/experts
+
+``--algo ppo`` (or ``dqn``) trains that algorithm instead for every task of ``--tasks``, with the
+zoo's ``n_timesteps``, e.g. a PPO expert for CartPole-v1 beside the shipped DQN one:
+
+    python scripts/train_experts.py --tasks CartPole-v1 --algo ppo --episodes 10 --out DIR
 """
 
 from __future__ import annotations
@@ -360,7 +365,7 @@ def make_task(
     task: str, args: argparse.Namespace, seeds: dict[str, np.ndarray], command: str
 ) -> dict[str, Any]:
     """Train the task's expert, save its rollouts, score it and the random policy."""
-    spec = TASKS[task]
+    spec = TASKS[task] if args.algo is None else ExpertSpec(args.algo, None, TASKS[task].target)
     expert_seeds, random_seeds, eval_seeds = seeds["expert"], seeds["random"], seeds["eval"]
     print(f"{task}: training {spec.algo.upper()} ...", flush=True)
     model, info = train_expert(task, spec, args.seed, eval_seeds, args.model_dir)
@@ -400,6 +405,9 @@ def main() -> None:
     parser.add_argument("--model-dir", type=Path, default=Path("runs/experts"),
                         help="where the SB3 model zips go (kept out of version control)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    parser.add_argument("--algo", choices=("dqn", "ppo"), default=None,
+                        help="train this zoo algorithm for every task of --tasks, at the zoo's "
+                        "n_timesteps (default: each task's own, see TASKS)")
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -428,7 +436,7 @@ def main() -> None:
     record = {k: record[k] for k in ("command", "hardware", "versions", "tasks")}
     atomic_write_text(json_path, json.dumps(record, indent=2) + "\n")
     regenerate = (f"python scripts/train_experts.py --seed {args.seed} --episodes {args.episodes} "
-                  f"--out {args.out}")
+                  f"--out {args.out}" + (f" --algo {args.algo}" if args.algo else ""))
     atomic_write_text(args.out / "README.md", readme(record, regenerate))
     total = sum(p.stat().st_size for p in args.out.glob("*.npz"))
     print(f"wrote {json_path} and {args.out / 'README.md'}; npz total {total / 1e6:.2f} MB")

@@ -1,0 +1,130 @@
+"""scripts/probe_episodes.py on two tiny episodes: one record per episode and method, every
+method of an episode on the same transitions, a classifier's returns recomputed by hand, the
+table's counts, and bad input refused with nothing written."""
+
+from __future__ import annotations
+
+import gzip
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from conftest import cartpole_demos
+from script_loader import load_script
+
+from lfd_torch.data import Transitions
+
+probe = load_script("probe_episodes")
+EVERY, EVAL = 5, 2
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return cartpole_demos(tmp_path_factory.mktemp("demos") / "cartpole.npz")
+
+
+@pytest.fixture(scope="module")
+def records(demos: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict]]:
+    out = tmp_path_factory.mktemp("probe") / "out"
+    code = probe.main([
+        "--task", "CartPole-v1", "--demos", str(demos), "--episodes", "2", "--every", str(EVERY),
+        "--methods", "classif", "logreg", "1nn", "--eval-episodes", str(EVAL),
+        "--threshold", "30", "--lfd-flags", "--steps 5 --nonexpert-trajectories 10",
+        "--out", str(out),
+    ])  # fmt: skip
+    assert code == 0
+    with gzip.open(out / "episodes.jsonl.gz", "rt") as f:
+        return out, [json.loads(line) for line in f]
+
+
+def test_one_record_per_episode_and_method_on_the_episode_subsampled(
+    demos: Path, records: tuple[Path, list[dict]]
+) -> None:
+    _, rows = records
+    assert [(r["episode"], r["method"]) for r in rows] == [
+        (e, m) for e in (0, 1) for m in ("classif", "logreg", "1nn")
+    ]
+    data = Transitions.load(demos)
+    for e in (0, 1):
+        mine = data.select(data.trajectory_ids == e).subsample(EVERY)
+        want = probe.transitions_hash(mine)
+        assert {r["data_sha256"] for r in rows if r["episode"] == e} == {want}
+        assert {r["n_transitions"] for r in rows if r["episode"] == e} == {len(mine)}
+        assert len(mine) == 12  # 60 steps, every 5th from the first
+
+
+def test_a_classifier_scores_what_a_hand_rollout_of_it_returns(
+    demos: Path, records: tuple[Path, list[dict]]
+) -> None:
+    import gymnasium as gym
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    _, rows = records
+    data = Transitions.load(demos)
+    mine = data.select(data.trajectory_ids == 1).subsample(EVERY)
+    x, y = mine.states.numpy(), mine.actions.numpy()
+    model = make_pipeline(StandardScaler(), LogisticRegression(C=10.0, max_iter=10_000)).fit(x, y)
+    env = gym.make("CartPole-v1")
+    want = []
+    for j in range(EVAL):
+        obs, _ = env.reset(seed=1_000_000 + j)
+        total, done = 0.0, False
+        while not done:
+            obs, r, term, trunc, _ = env.step(int(model.predict(obs[None].astype(np.float32))[0]))
+            total, done = total + r, term or trunc
+        want.append(total)
+    (row,) = [r for r in rows if r["episode"] == 1 and r["method"] == "logreg"]
+    assert row["returns"] == want
+    assert row["train_accuracy"] == pytest.approx(float((model.predict(x) == y).mean()))
+    nn = [r for r in rows if r["method"] == "1nn"]
+    assert all(r["train_accuracy"] == 1.0 for r in nn)  # distinct states: 1-NN fits them all
+
+
+def test_the_table_counts_the_episodes_at_the_threshold(
+    records: tuple[Path, list[dict]],
+) -> None:
+    out, rows = records
+    table = (out / "episodes.md").read_text()
+    last = table.strip().splitlines()[-1]
+    counts = [
+        sum(r["return_mean"] >= 30 for r in rows if r["method"] == m)
+        for m in ("classif", "logreg", "1nn")
+    ]
+    assert last == "| at or above 30 | " + " | ".join(map(str, counts)) + " |"
+    assert "--episodes 2" in table  # the command that made it
+
+
+@pytest.mark.parametrize(
+    "extra, says",
+    [
+        (["--episodes", "3"], "holds 2 episodes"),
+        (["--every", "0"], "at least 1"),
+    ],
+)
+def test_bad_input_is_one_line_and_writes_nothing(
+    demos: Path, tmp_path: Path, capsys: Any, extra: list[str], says: str
+) -> None:
+    out = tmp_path / "out"
+    argv = ["--task", "CartPole-v1", "--demos", str(demos), "--out", str(out), *extra]
+    assert probe.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and says in err
+    assert not out.exists()
+
+
+def test_a_missing_demonstration_file_is_refused(tmp_path: Path, capsys: Any) -> None:
+    argv = [
+        "--task",
+        "CartPole-v1",
+        "--demos",
+        str(tmp_path / "none.npz"),
+        "--out",
+        str(tmp_path / "out"),
+    ]
+    assert probe.main(argv) == 2
+    assert "none.npz" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
