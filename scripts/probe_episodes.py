@@ -20,7 +20,8 @@ family does well from an episode, the episode does not pin the expert's policy d
         --episodes 10 --every 20 --out docs/benchmarks/episodes/cartpole-1in20
 
 It writes ``{out}/episodes.jsonl.gz`` (one JSON line per episode and method, with the
-transitions' SHA-256, the returns and the train accuracy) and ``{out}/episodes.md`` (returns,
+transitions' SHA-256 as ``bench_gym.py`` computes it, the returns, the train accuracy and the
+command) and ``{out}/episodes.md`` (returns,
 one row per episode), both atomically, with the command in the table's header.
 """
 
@@ -133,7 +134,7 @@ def probe_episode(
             "seed": args.seed, "eval_seed": seed, "n_transitions": len(expert),
             "data_sha256": transitions_hash(expert), "returns": [float(r) for r in returns],
             "return_mean": float(returns.mean()), "train_accuracy": accuracy,
-            "lfd_flags": args.lfd_flags,
+            "lfd_flags": args.lfd_flags, "command": args.command, "threshold": args.threshold,
         })  # fmt: skip
         print(
             f"episode {episode_id} {method}: return {returns.mean():.1f}, "
@@ -144,7 +145,9 @@ def probe_episode(
     return rows
 
 
-def markdown(rows: Sequence[dict[str, Any]], command: str, threshold: float | None) -> str:
+def markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """The table of ``rows`` (one probe's records, which hold its command and threshold)."""
+    command, threshold = rows[0]["command"], rows[0]["threshold"]
     methods = list(dict.fromkeys(r["method"] for r in rows))
     episodes = sorted({r["episode"] for r in rows})
     cell = {(r["episode"], r["method"]): r for r in rows}
@@ -204,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    command = "python scripts/probe_episodes.py " + " ".join(
+    args.command = "python scripts/probe_episodes.py " + " ".join(
         shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)
     )
     try:
@@ -229,7 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     write_records(args.out / "episodes.jsonl.gz", rows)
-    atomic_write_text(args.out / "episodes.md", markdown(rows, command, args.threshold))
+    atomic_write_text(args.out / "episodes.md", markdown(rows))
     print(f"wrote {args.out / 'episodes.md'}")
     return 0
 

@@ -435,8 +435,11 @@ def main() -> None:
     record["versions"] = versions()
     record = {k: record[k] for k in ("command", "hardware", "versions", "tasks")}
     atomic_write_text(json_path, json.dumps(record, indent=2) + "\n")
+    recorded = [t for t in TASKS if t in record["tasks"]]
     regenerate = (f"python scripts/train_experts.py --seed {args.seed} --episodes {args.episodes} "
-                  f"--out {args.out}" + (f" --algo {args.algo}" if args.algo else ""))
+                  f"--out {args.out}"
+                  + ("" if recorded == list(TASKS) else " --tasks " + " ".join(recorded))
+                  + (f" --algo {args.algo}" if args.algo else ""))
     atomic_write_text(args.out / "README.md", readme(record, regenerate))
     total = sum(p.stat().st_size for p in args.out.glob("*.npz"))
     print(f"wrote {json_path} and {args.out / 'README.md'}; npz total {total / 1e6:.2f} MB")

@@ -128,3 +128,22 @@ def test_a_missing_demonstration_file_is_refused(tmp_path: Path, capsys: Any) ->
     assert probe.main(argv) == 2
     assert "none.npz" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("folder", ["cartpole-1in20", "cartpole-ppo-1in20"])
+def test_a_committed_probe_is_what_its_records_say_on_the_shipped_episodes(folder: str) -> None:
+    root = Path(__file__).resolve().parents[1]
+    out = root / "docs" / "benchmarks" / "episodes" / folder
+    with gzip.open(out / "episodes.jsonl.gz", "rt") as f:
+        rows = [json.loads(line) for line in f]
+    assert (out / "episodes.md").read_text() == probe.markdown(rows)
+    args = probe.build_parser().parse_args(rows[0]["command"].split()[2:])
+    data = Transitions.load(root / args.demos)
+    for e in range(args.episodes):
+        mine = data.select(data.trajectory_ids == e).subsample(args.every)
+        of_e = [r for r in rows if r["episode"] == e]
+        assert [r["method"] for r in of_e] == list(args.methods)
+        assert {r["data_sha256"] for r in of_e} == {probe.transitions_hash(mine)}
+        for r in of_e:
+            assert len(r["returns"]) == args.eval_episodes
+            assert r["return_mean"] == pytest.approx(float(np.mean(r["returns"])))
