@@ -184,19 +184,30 @@ def normalized(ret: float, ref: dict[str, float]) -> float:
 
 
 # ----------------------------------------------------------------------------------- methods
-def lfd_config(task: str, demos: str, method: str, seed: int, args: argparse.Namespace) -> Any:
+def lfd_config(
+    task: str, demos: str, method: str, seed: int, args: argparse.Namespace, every: int = 1
+) -> Any:
+    """The ``TrainConfig`` of one lfd run: ``--lfd-flags`` appended, but refused where they
+    would change what the script fixes (the task, the transitions, the method, the seed and the
+    evaluation episodes). ``every`` is ``--demo-every`` (the benchmark thins in :func:`select`)."""
+    try:
+        flags = shlex.split(args.lfd_flags)
+    except ValueError as err:
+        raise BenchError(f"--lfd-flags {args.lfd_flags!r}: {err}") from None
     argv = [
         "--env", task, "--demos", demos, "--algo", method, "--score", "mlp",
         "--seed", str(seed), "--no-progress", "--eval-episodes", str(args.eval_episodes),
-        *shlex.split(args.lfd_flags),
+        *(["--demo-every", str(every)] if every != 1 else []), *flags,
     ]  # fmt: skip
     cfg = train.parse_config(argv)
-    chosen = (cfg.env, cfg.demos, cfg.algo, cfg.seed, cfg.demo_episodes, cfg.demo_every)
-    if chosen != (task, demos, method, seed, None, 1):
+    chosen = (cfg.env, cfg.demos, cfg.algo, cfg.seed, cfg.demo_episodes, cfg.demo_every,
+              cfg.eval_episodes)  # fmt: skip
+    if chosen != (task, demos, method, seed, None, every, args.eval_episodes):
         raise BenchError(
-            f"--lfd-flags {args.lfd_flags!r}: the benchmark sets the task, the transitions "
-            "(--n-episodes N or N/M), the method and the seed itself; leave --env, --demos, "
-            "--demo-episodes, --demo-every, --algo and --seed out of --lfd-flags"
+            f"--lfd-flags {args.lfd_flags!r}: the script sets the task, the transitions, the "
+            "method, the seed and the evaluation episodes itself; leave --env, --demos, "
+            "--demo-episodes, --demo-every, --algo, --seed and --eval-episodes out of "
+            "--lfd-flags (use the script's own options)"
         )
     train.check_config(cfg)
     return cfg

@@ -19,18 +19,17 @@ family does well from an episode, the episode does not pin the expert's policy d
     python scripts/probe_episodes.py --task CartPole-v1 --demos docs/experts/CartPole-v1.npz \
         --episodes 10 --every 20 --out docs/benchmarks/episodes/cartpole-1in20
 
-It writes ``{out}/episodes.jsonl.gz`` (one JSON line per episode and method, with the
-transitions' SHA-256 as ``bench_gym.py`` computes it, the returns, the train accuracy and the
-command) and ``{out}/episodes.md`` (returns,
-one row per episode), both atomically, with the command in the table's header.
+``--demos`` is an ``.npz`` of lfd_torch Transitions or a local Minari dataset (id or path), as
+for ``python -m lfd_torch.train``, on a task with vector observations and discrete actions. It
+writes ``{out}/episodes.jsonl.gz`` (one JSON line per episode and method, with the SHA-256 of
+the transitions as ``bench_gym.py`` computes it, the returns, the train accuracy and the
+command) and then ``{out}/episodes.md`` (mean returns, one row per episode), each atomically.
 """
 
 from __future__ import annotations
 
 import argparse
-import gzip
-import io
-import json
+import os
 import shlex
 import sys
 import tempfile
@@ -41,15 +40,17 @@ from typing import Any
 import numpy as np
 
 from lfd_torch import train
-from lfd_torch.atomic import atomic_write_bytes, atomic_write_text
+from lfd_torch.atomic import atomic_write_text
 from lfd_torch.data import DataError, Transitions
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_gym import transitions_hash  # noqa: E402  (the benchmark's hash of the same data)
+# the benchmark's hash of the same data, its guarded lfd config and its records file
+from bench_gym import BenchError, lfd_config, transitions_hash, write_records  # noqa: E402
 
 LFD_METHODS = ("rcal", "classif")
 SKLEARN_METHODS = ("logreg", "linsvm", "rbfsvm", "1nn", "3nn", "forest")
 METHODS = (*LFD_METHODS, *SKLEARN_METHODS)
+MIN_TRANSITIONS = 3  # 3nn's neighbours
 
 
 class ProbeError(Exception):
@@ -77,17 +78,6 @@ def classifier(name: str, seed: int) -> Any:
     return make_pipeline(StandardScaler(), model)
 
 
-def lfd_config(args: argparse.Namespace, demos: Path, method: str) -> Any:
-    argv = [
-        "--env", args.task, "--demos", str(demos), "--demo-every", str(args.every),
-        "--algo", method, "--score", "mlp", "--seed", str(args.seed), "--no-progress",
-        "--eval-episodes", str(args.eval_episodes), *shlex.split(args.lfd_flags),
-    ]  # fmt: skip
-    cfg = train.parse_config(argv)
-    train.check_config(cfg)
-    return cfg
-
-
 def fit_classifier(name: str, seed: int, data: Transitions) -> Callable[[np.ndarray], np.ndarray]:
     """``predict`` of ``name`` fitted on ``data``'s (state, action) pairs (a constant when the
     expert took one action only, which scikit-learn's classifiers refuse)."""
@@ -99,42 +89,81 @@ def fit_classifier(name: str, seed: int, data: Transitions) -> Callable[[np.ndar
     return predict
 
 
+def load_episodes(args: argparse.Namespace) -> list[tuple[int, Transitions]]:
+    """The first ``--episodes`` episodes of ``--demos`` (by trajectory id), each whole, checked
+    against the task's spaces as ``lfd_torch.train`` checks them."""
+    import gymnasium as gym
+
+    try:
+        env = gym.make(args.task)
+    except Exception as err:  # gymnasium raises several kinds for an unknown or broken id
+        raise ProbeError(f"--task {args.task}: {err}") from None
+    obs, act = env.observation_space, env.action_space
+    env.close()
+    if not isinstance(obs, gym.spaces.Box) or not isinstance(act, gym.spaces.Discrete):
+        raise ProbeError(
+            f"--task {args.task}: the probe needs vector observations and discrete "
+            f"actions, the task has {obs} and {act}"
+        )
+    data = train.load_demos(str(args.demos), None, int(act.n), int(np.prod(obs.shape)))
+    ids = np.unique(data.trajectory_ids.cpu().numpy())
+    if len(ids) < args.episodes:
+        raise ProbeError(
+            f"--episodes {args.episodes}: --demos {args.demos} holds {len(ids)} episodes"
+        )
+    episodes = [(int(e), data.select(data.trajectory_ids == int(e))) for e in ids[: args.episodes]]
+    for e, one in episodes:
+        if len(one.subsample(args.every)) < MIN_TRANSITIONS:
+            raise ProbeError(
+                f"episode {e} of --demos keeps {len(one.subsample(args.every))} "
+                f"transitions at --every {args.every}; the probe needs "
+                f"{MIN_TRANSITIONS} (lower --every)"
+            )
+    return episodes
+
+
 def probe_episode(
     args: argparse.Namespace, episode: Transitions, demos: Path, episode_id: int
 ) -> list[dict[str, Any]]:
     """Every method of ``args.methods`` on one episode: one record each."""
     episode.save(demos)
-    base = lfd_config(args, demos, "classif")
+    base = lfd_config(args.task, str(demos), "classif", args.seed, args, args.every)
     problem = train.make_problem(base)  # the transitions and the env every method gets
     expert, env = problem.expert, problem.env
+    start = int(env.action_space.start)
     seed = train.eval_seed(base)
+    data_sha256 = transitions_hash(expert)
     rows = []
     for method in args.methods:
         if method in LFD_METHODS:
-            cfg = lfd_config(args, demos, method)
-            own = train.make_problem(cfg)
-            if transitions_hash(own.expert) != transitions_hash(expert):
-                raise AssertionError("lfd drew other expert transitions than the probe's")
+            cfg = lfd_config(args.task, str(demos), method, args.seed, args, args.every)
+            own = problem if method == "classif" else train.make_problem(cfg)
             _, metrics = train.fit_problem(cfg, own)
-            own.env.close()
             returns = np.asarray(metrics["eval_returns"], dtype=np.float64)
             accuracy = float(metrics["train_accuracy"])
+            seen = transitions_hash(own.expert)
+            if own is not problem:
+                own.env.close()
         else:
             predict = fit_classifier(method, args.seed, expert)
             x = expert.states.cpu().numpy().reshape(len(expert), -1)
             accuracy = float((predict(x) == expert.actions.cpu().numpy()).mean())
             returns = train.rollout_returns(
                 env,
-                lambda obs, f=predict: int(f(np.asarray(obs, dtype=np.float32).reshape(1, -1))[0]),
+                lambda obs, f=predict: (
+                    start + int(f(np.asarray(obs, dtype=np.float32).reshape(1, -1))[0])
+                ),
                 args.eval_episodes,
                 seed,
             )
+            seen = data_sha256
         rows.append({
             "task": args.task, "episode": episode_id, "every": args.every, "method": method,
             "seed": args.seed, "eval_seed": seed, "n_transitions": len(expert),
-            "data_sha256": transitions_hash(expert), "returns": [float(r) for r in returns],
-            "return_mean": float(returns.mean()), "train_accuracy": accuracy,
-            "lfd_flags": args.lfd_flags, "command": args.command, "threshold": args.threshold,
+            "data_sha256": data_sha256, "seen_sha256": seen,
+            "returns": [float(r) for r in returns], "return_mean": float(returns.mean()),
+            "train_accuracy": accuracy, "lfd_flags": args.lfd_flags, "command": args.command,
+            "threshold": args.threshold,
         })  # fmt: skip
         print(
             f"episode {episode_id} {method}: return {returns.mean():.1f}, "
@@ -153,7 +182,7 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     cell = {(r["episode"], r["method"]): r for r in rows}
     r0 = rows[0]
     lines = [
-        f"# One episode at a time: {r0['task']}, every {r0['every']}th step kept",
+        f"# One episode at a time: {r0['task']}, one step in {r0['every']} kept",
         "",
         f"Produced by `{command}`. Mean return over {len(r0['returns'])} held-out episodes "
         f"(reset seeds {r0['eval_seed']} and up); in brackets the train accuracy on the "
@@ -166,7 +195,7 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
         cells = []
         for m in methods:
             r = cell.get((e, m))
-            cells.append("" if r is None else f"{r['return_mean']:.0f} ({r['train_accuracy']:.2f})")
+            cells.append("" if r is None else f"{r['return_mean']:.1f} ({r['train_accuracy']:.2f})")
         lines.append(f"| {e} | " + " | ".join(cells) + " |")
     if threshold is not None:
         counts = [
@@ -177,18 +206,10 @@ def markdown(rows: Sequence[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_records(path: Path, rows: Sequence[dict[str, Any]]) -> None:
-    buf = io.BytesIO()
-    with gzip.GzipFile(fileobj=buf, mode="wb", mtime=0) as gz:
-        for r in rows:
-            gz.write((json.dumps(r, sort_keys=True) + "\n").encode())
-    atomic_write_bytes(path, buf.getvalue())
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     p.add_argument("--task", required=True, help="Gymnasium id, e.g. CartPole-v1")
-    p.add_argument("--demos", type=Path, required=True, help="an lfd_torch .npz of episodes")
+    p.add_argument("--demos", required=True, help="an lfd_torch .npz, or a local Minari dataset")
     p.add_argument("--episodes", type=int, default=10, help="the first N episodes (default 10)")
     p.add_argument("--every", type=int, default=1, help="keep every M-th step (default 1)")
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
@@ -207,33 +228,33 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    args.command = "python scripts/probe_episodes.py " + " ".join(
-        shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)
+    args.command = "python scripts/probe_episodes.py " + shlex.join(
+        sys.argv[1:] if argv is None else argv
     )
     try:
         if args.episodes < 1 or args.every < 1 or args.eval_episodes < 1:
             raise ProbeError("--episodes, --every and --eval-episodes must be at least 1")
-        try:
-            data = Transitions.load(args.demos)
-        except (DataError, OSError) as err:
-            raise ProbeError(f"--demos {str(args.demos)!r}: {err}") from None
-        ids = np.unique(data.trajectory_ids.cpu().numpy())
-        if len(ids) < args.episodes:
-            raise ProbeError(
-                f"--episodes {args.episodes}: {str(args.demos)!r} holds {len(ids)} episodes"
-            )
+        for method in set(args.methods) & set(LFD_METHODS):  # --lfd-flags, before any work
+            lfd_config(args.task, "demos.npz", method, args.seed, args, args.every)
+        episodes = load_episodes(args)
         rows: list[dict[str, Any]] = []
         with tempfile.TemporaryDirectory() as tmp:
-            for k, e in enumerate(ids[: args.episodes]):
-                one = data.select(data.trajectory_ids == int(e))
-                rows += probe_episode(args, one, Path(tmp) / f"episode{k}.npz", int(e))
-    except (ProbeError, train.UsageError, DataError) as err:
+            for k, (e, one) in enumerate(episodes):
+                demos = Path(tmp) / f"episode{k}.npz"
+                try:
+                    rows += probe_episode(args, one, demos, e)
+                except (train.UsageError, DataError, BenchError) as err:  # name the user's file
+                    raise ProbeError(
+                        f"episode {e} of --demos {args.demos}: "
+                        + str(err).replace(os.fspath(demos), "(the episode)")
+                    ) from None
+    except (ProbeError, train.UsageError, DataError, BenchError) as err:
         print(f"probe_episodes.py: error: {err}", file=sys.stderr)
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     write_records(args.out / "episodes.jsonl.gz", rows)
     atomic_write_text(args.out / "episodes.md", markdown(rows))
-    print(f"wrote {args.out / 'episodes.md'}")
+    print(f"wrote {args.out / 'episodes.jsonl.gz'} and {args.out / 'episodes.md'}")
     return 0
 
 

@@ -396,6 +396,26 @@ def make_task(
     return info
 
 
+def regenerate(record: dict[str, Any], out: Path) -> str:
+    """The commands that remake ``record``'s tasks as recorded (their seed, episodes and
+    algorithm; one command per such group, ``--algo`` where it is not the task's own)."""
+    groups: dict[tuple[int, int, str | None], list[str]] = {}
+    for task in TASKS:
+        if task in record["tasks"]:
+            info = record["tasks"][task]
+            algo = str(info["algo"]).lower()
+            own = None if algo == TASKS[task].algo else algo
+            key = (int(info["seed"]), int(info["episodes"]), own)
+            groups.setdefault(key, []).append(task)
+    lines = []
+    for (seed, episodes, algo), tasks in groups.items():
+        cmd = f"python scripts/train_experts.py --seed {seed} --episodes {episodes} --out {out}"
+        if len(groups) > 1 or tasks != list(TASKS):
+            cmd += " --tasks " + " ".join(tasks)
+        lines.append(cmd + (f" --algo {algo}" if algo else ""))
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
@@ -435,12 +455,7 @@ def main() -> None:
     record["versions"] = versions()
     record = {k: record[k] for k in ("command", "hardware", "versions", "tasks")}
     atomic_write_text(json_path, json.dumps(record, indent=2) + "\n")
-    recorded = [t for t in TASKS if t in record["tasks"]]
-    regenerate = (f"python scripts/train_experts.py --seed {args.seed} --episodes {args.episodes} "
-                  f"--out {args.out}"
-                  + ("" if recorded == list(TASKS) else " --tasks " + " ".join(recorded))
-                  + (f" --algo {args.algo}" if args.algo else ""))
-    atomic_write_text(args.out / "README.md", readme(record, regenerate))
+    atomic_write_text(args.out / "README.md", readme(record, regenerate(record, args.out)))
     total = sum(p.stat().st_size for p in args.out.glob("*.npz"))
     print(f"wrote {json_path} and {args.out / 'README.md'}; npz total {total / 1e6:.2f} MB")
 

@@ -250,7 +250,8 @@ def test_pool_reports_two_folders_as_one_table(
 
 
 @pytest.mark.parametrize(
-    "flags", ["--demo-every 20", "--demo-episodes 2", "--seed 3", "--algo tree"]
+    "flags",
+    ["--demo-every 20", "--demo-episodes 2", "--seed 3", "--algo tree", "--eval-episodes 5"],
 )
 def test_lfd_flags_cannot_change_what_the_benchmark_fixes(flags: str) -> None:
     import argparse
@@ -265,3 +266,11 @@ def test_lfd_flags_cannot_change_what_the_benchmark_fixes(flags: str) -> None:
         0,
         argparse.Namespace(lfd_flags="--lam 0.1", eval_episodes=2),
     )
+
+
+def test_lfd_flags_that_do_not_split_are_one_bench_error() -> None:
+    import argparse
+
+    args = argparse.Namespace(lfd_flags="--lam '0.1", eval_episodes=2)
+    with pytest.raises(bench.BenchError, match="No closing quotation"):
+        bench.lfd_config("CartPole-v1", "demos.npz", "rcal", 0, args)
