@@ -78,26 +78,31 @@ def classifier(name: str, seed: int) -> Any:
     return make_pipeline(StandardScaler(), model)
 
 
-def fit_classifier(name: str, seed: int, data: Transitions) -> Callable[[np.ndarray], np.ndarray]:
+def fit_classifier(
+    name: str, seed: int, data: Transitions
+) -> tuple[Callable[[np.ndarray], np.ndarray], float]:
     """``predict`` of ``name`` fitted on ``data``'s (state, action) pairs (a constant when the
-    expert took one action only, which scikit-learn's classifiers refuse)."""
+    expert took one action only, which scikit-learn's classifiers refuse), and its accuracy on
+    them."""
     x = data.states.cpu().numpy().reshape(len(data), -1)
     y = data.actions.cpu().numpy()
+    predict: Callable[[np.ndarray], np.ndarray]
     if len(np.unique(y)) < 2:
-        return lambda s: np.full(len(s), y[0])
-    predict: Callable[[np.ndarray], np.ndarray] = classifier(name, seed).fit(x, y).predict
-    return predict
+        predict = lambda s: np.full(len(s), y[0])  # noqa: E731
+    else:
+        predict = classifier(name, seed).fit(x, y).predict
+    return predict, float((predict(x) == y).mean())
 
 
-def load_episodes(args: argparse.Namespace) -> list[tuple[int, Transitions]]:
+def load_episodes(args: argparse.Namespace, cfg: Any) -> list[tuple[int, Transitions]]:
     """The first ``--episodes`` episodes of ``--demos`` (by trajectory id), each whole, checked
-    against the task's spaces as ``lfd_torch.train`` checks them."""
+    against the spaces of ``cfg``'s env as ``lfd_torch.train`` checks them."""
     import gymnasium as gym
 
     try:
-        env = gym.make(args.task)
-    except Exception as err:  # gymnasium raises several kinds for an unknown or broken id
-        raise ProbeError(f"--task {args.task}: {err}") from None
+        env = train.make_env(cfg)
+    except train.UsageError as err:  # lfd's --env is the probe's --task
+        raise ProbeError(str(err).replace("--env", "--task", 1)) from None
     obs, act = env.observation_space, env.action_space
     env.close()
     if not isinstance(obs, gym.spaces.Box) or not isinstance(act, gym.spaces.Discrete):
@@ -113,11 +118,11 @@ def load_episodes(args: argparse.Namespace) -> list[tuple[int, Transitions]]:
         )
     episodes = [(int(e), data.select(data.trajectory_ids == int(e))) for e in ids[: args.episodes]]
     for e, one in episodes:
-        if len(one.subsample(args.every)) < MIN_TRANSITIONS:
+        kept = len(one.subsample(args.every))
+        if kept < MIN_TRANSITIONS:
             raise ProbeError(
-                f"episode {e} of --demos keeps {len(one.subsample(args.every))} "
-                f"transitions at --every {args.every}; the probe needs "
-                f"{MIN_TRANSITIONS} (lower --every)"
+                f"episode {e} of --demos keeps {kept} transitions at --every {args.every}; the "
+                f"probe needs {MIN_TRANSITIONS} (lower --every)"
             )
     return episodes
 
@@ -145,9 +150,7 @@ def probe_episode(
             if own is not problem:
                 own.env.close()
         else:
-            predict = fit_classifier(method, args.seed, expert)
-            x = expert.states.cpu().numpy().reshape(len(expert), -1)
-            accuracy = float((predict(x) == expert.actions.cpu().numpy()).mean())
+            predict, accuracy = fit_classifier(method, args.seed, expert)
             returns = train.rollout_returns(
                 env,
                 lambda obs, f=predict: (
@@ -234,9 +237,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.episodes < 1 or args.every < 1 or args.eval_episodes < 1:
             raise ProbeError("--episodes, --every and --eval-episodes must be at least 1")
-        for method in set(args.methods) & set(LFD_METHODS):  # --lfd-flags, before any work
+        # --lfd-flags checked before any work: the base config (the probe's transitions and
+        # env) and each lfd learner's
+        base = lfd_config(args.task, "demos.npz", "classif", args.seed, args, args.every)
+        for method in set(args.methods) & set(LFD_METHODS):
             lfd_config(args.task, "demos.npz", method, args.seed, args, args.every)
-        episodes = load_episodes(args)
+        episodes = load_episodes(args, base)
         rows: list[dict[str, Any]] = []
         with tempfile.TemporaryDirectory() as tmp:
             for k, (e, one) in enumerate(episodes):

@@ -115,6 +115,7 @@ def test_the_table_counts_the_episodes_at_the_threshold(
         (["--lfd-flags", "--lam '0.1"], "No closing quotation"),
         (["--task", "Acrobot-v1"], "observations have 4 values, the env's have 6"),
         (["--task", "FrozenLake-v1"], "needs vector observations"),
+        (["--task", "NoSuch-v0"], "--task NoSuch-v0: cannot make it"),
     ],
 )
 def test_bad_input_is_one_line_and_writes_nothing(
